@@ -36,17 +36,20 @@ Presets (``PRESETS``):
   No derivative filter (the paper has none). Under this reading the paper's integral gain is
   far too high for this plant (unstable in closed loop, see control.model and docs/control.md);
   it is kept as a named reference, not for use.
-* ``"tuned"`` (default): kp 0.25, ki 5, kd 0, k_e 2, k_ec 0.05, k_u1 0.05, tau_d 0.03.
-  Integral-dominant for this plant (valve ~0.1 s lag + ~15 ms dead time, chamber lag,
-  contact stiffness ~2 N/mm, moving mass ~1.4 kg, T = 30 ms). The net-force -> contact-force
-  path has a static gain of ~1 (at rest all the net force ends in the pad), so the loop needs
-  no proportional gain for accuracy; what limits it is phase lag and, on the simulator's
-  plant, the lightly damped pad mode (~38 rad/s) that kp and kd excite. ki sets the
-  crossover (~4.8 rad/s), a small kp adds lead, the fuzzy part is kept small (its local
-  slope ~1.5 adds at most 0.15 to kp). Friction (~0.4 N) is overcome by the integral, not
-  by kp. Discrete margins: GM 12.9 dB / PM 72° on the simulator's plant (8.9 dB / 79° with
-  the fuzzy part's worst slope), 15.3 dB / 56° on the brief's nominal plant
-  (docs/control.md). Provisional: to be retuned on the simulator.
+* ``"tuned"`` (default): kp 0.33, ki 4.6, kd 0, k_e 16.7, k_ec 0.4, k_u1 0.0086, tau_d 0.045,
+  tuned on the simulator for the paper's recipe (docs/control.md, "Tuning and results").
+  These gains run whenever the robot is not feeding (approach, contact ramp, settling, a
+  still part) and are linearly stable with margin on both plant models (simulator, 1 kg,
+  worst fuzzy slope: GM 6.7 dB, PM 88°; brief's nominal plant: GM 15.4 dB, PM 71°). While
+  the robot feeds the loop multiplies kp and k_u1 by ``LoopConfig.feed_gain_scale`` (7: kp
+  2.31, k_u1 0.060): the path error then keeps the piston in stick-slip (friction
+  0.55/0.4 N, 2 N/mm pad), and only a high gain gets the net force across the friction band
+  fast enough at each path reversal. The fuzzy part is then a smooth friction compensator:
+  it saturates at |e| >= 0.36 N with |u1| <= 0.32 N, about the Coulomb friction, and its ec
+  input (saturating at 15 N/s, a slip's force rate) backs it off while the force is already
+  moving. Those feed gains would not be linearly stable on a freely sliding piston (the
+  ~5 Hz pad mode): on the simulator friction stops every slip; on a cell with much less
+  friction they must be re-checked (docs/control.md lists the caveat).
 """
 
 from __future__ import annotations
@@ -106,15 +109,17 @@ PRESETS: dict[str, FuzzyPIDGains] = {
         k_u1=0.50895,  # 0.05 V · 10.179 N/V per fuzzy unit
         tau_d=0.0,
     ),
-    # Integral-dominant, checked with control.model (docs/control.md §6); provisional.
+    # Tuned on the simulator for the paper's recipe (docs/control.md, "Tuning and results").
+    # This runs whenever the robot is not feeding; while it feeds, the loop multiplies kp
+    # and k_u1 by LoopConfig.feed_gain_scale (7: kp 2.31, k_u1 0.060).
     "tuned": FuzzyPIDGains(
-        kp=0.25,  # small lead only: more kp excites the ~5 Hz pad-contact resonance
-        ki=5.0,  # sets the crossover (~4.8 rad/s) for a unit-static-gain lag plant
-        kd=0.0,  # derivative would cost gain margin at the contact resonance
-        k_e=2.0,  # ±3 N saturates the fuzzy universe
-        k_ec=0.05,  # ±120 N/s saturates it
-        k_u1=0.05,  # at most ±0.27 N from the fuzzy part (v0 is within ±16/3)
-        tau_d=0.03,  # one sample: tames sensor noise in ec
+        kp=0.33,  # x7 while feeding: pushes across the friction band at path reversals
+        ki=4.6,  # removes the valves' static errors and the friction bias; ~4.6 rad/s
+        kd=0.0,  # a derivative only costs margin at the ~5 Hz pad mode
+        k_e=16.7,  # |e| >= 0.36 N saturates the fuzzy universe
+        k_ec=0.4,  # 15 N/s saturates it: a slip's force rate, not the path drift
+        k_u1=0.0086,  # x7 while feeding: |u1| <= 0.32 N, about the friction band
+        tau_d=0.045,  # ec filter (1.5 samples): sensor noise out of the rate input
     ),
 }
 DEFAULT_PRESET = "tuned"

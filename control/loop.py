@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import queue
 import threading
 import time
@@ -23,7 +24,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from control import commands as C
-from control.allocation import AllocationConfig, Allocator
+from control.allocation import ROD_MODULATED, AllocationConfig, Allocator, HysteresisCompensator
 from control.cell import Cell
 from control.daq import DAQError
 from control.events import EventLog
@@ -31,7 +32,7 @@ from control.fuzzy_pid import PRESETS, FuzzyPID, FuzzyPIDGains
 from control.gravity import contact_force_scalar
 from control.safety import ALARM_TEXT, WARNINGS, Alarm, SafetyLimits, State, Supervisor
 from control.sample import SampleRing
-from control.sequencer import Sequencer
+from control.sequencer import Phase, Sequencer
 from control.stats import LatencyStats
 
 G_ACC = 9.80665
@@ -51,13 +52,48 @@ class LoopConfig:
     tilt_rad: float = math.radians(5.0)  # tool axis to surface normal (stage value during runs)
     preload_s: float = 0.4
     approach_force_n: float = 0.3  # small force target while moving towards the part
-    contact_threshold_n: float = 0.15  # compensated force above this means contact
+    contact_threshold_n: float = 0.2  # compensated force above this means contact...
+    # ...for this many consecutive cycles. Out of contact the sensor reads the tool's
+    # inertia m_tool·a: a piston that breaks away and accelerates reads 0.1-0.25 N for a
+    # few cycles (longest for heavy tools) until the approach back-off below acts through
+    # the valves' ~0.1 s lag; 5 cycles (150 ms) outlast that, a real contact stays.
+    contact_confirm_cycles: int = 5
+    # The approach starts this far below the net force that would hold the approach force
+    # (feed-forward plus the integral learned in the last regulation), not at the retract
+    # force: the piston stays on its stop, and the integral has ~1 N to climb, not ~7 N.
+    approach_start_margin_n: float = 1.0
+    # Before anything was learned: the feed-forward alone can be off by the valves' static
+    # errors (up to ~±2.3 N of net force), so start further below it.
+    approach_start_margin_first_n: float = 2.5
+    # Out of contact the sensor reads the tool's inertia, m_tool·a: a reading above
+    # ``approach_motion_n`` means the piston has broken away and accelerates. The integral
+    # then steps back by ``approach_backoff_n`` (once per slide), which drops the push below
+    # the sliding friction so the piston stops again after a short slide; otherwise the
+    # ~0.15 N between static and sliding friction accelerates it over the ~15 mm to the part
+    # and it arrives at ~50 mm/s. Creeping in slides, it arrives at a few mm/s.
+    approach_motion_n: float = 0.07
+    approach_backoff_n: float = 0.3
+    # While the robot feeds along the path (regulating, sequencer FEEDING) kp and k_u1 are
+    # multiplied by this; otherwise (approach, contact ramp, settling, manual operation on
+    # a still part) the preset runs as it is. Feeding, the path error keeps the piston in
+    # stick-slip, and only a high gain gets the net force across the friction band fast
+    # enough at each path reversal. On a still part the same gains hunt by ~0.3 N of
+    # stick-slip, and on a freely sliding piston in contact they would not be linearly
+    # stable, so everything else keeps the linear-stable preset. 1.0 switches this off
+    # (docs/control.md, "Tuning and results", with the caveats).
+    feed_gain_scale: float = 7.0
     ramp_s: float = 1.0  # approach force -> target after contact
     retract_s: float = 0.8  # time in RETRACT before IDLE
     retract_ramp_s: float = 0.4  # pressures move to the retract state over this time
     preset: str = "tuned"
-    allocation: AllocationConfig = field(default_factory=AllocationConfig)
+    allocation: AllocationConfig = field(default_factory=lambda: ROD_MODULATED)
     limits: SafetyLimits = field(default_factory=SafetyLimits)
+    # SCHED_FIFO priority of the loop thread (1-99; 0 = ordinary scheduling). With it the
+    # kernel wakes the loop ahead of every ordinary thread on the machine, which is what
+    # keeps the wake-up lateness flat while the server and its clients load both cores
+    # (docs/loop-timing.md). Best effort: refused (no CAP_SYS_NICE) it is an event, not a
+    # failure. Only the loop thread gets it, never the threads that pump commands/events.
+    realtime_priority: int = 0
 
 
 class ControlLoop:
@@ -70,8 +106,10 @@ class ControlLoop:
         self.events = events or EventLog()
         self.supervisor = Supervisor(self.config.limits)
         self.allocator = Allocator(self.config.allocation)
+        self.hysteresis = HysteresisCompensator(self.config.allocation)
         self.gains = gains or PRESETS[self.config.preset]
         self.controller = FuzzyPID(self.gains, self.allocator.force_range())
+        self._feeding = False  # the controller runs the feed gains (preset × feed_gain_scale)
         self.sequencer = Sequencer(cell.robot, self.events)
         self.stats = LatencyStats()
         self._commands: queue.SimpleQueue[Any] = queue.SimpleQueue()
@@ -90,6 +128,11 @@ class ControlLoop:
         self._missed_pending = 0
         self._last_alloc = self.allocator.retract()
         self._retract_from = (self._last_alloc.p_rodless_mpa, self._last_alloc.p_rod_mpa)
+        self._contact_count = 0  # consecutive cycles above the contact threshold (APPROACH)
+        self._sliding = False  # APPROACH: the reading shows the piston moving (backed off)
+        self._retract_recent: list[float] = []  # RETRACT: the last readings, for check_liftoff
+        self._approach_init = False  # set when APPROACH starts: choose the start output
+        self._bias_n: float | None = None  # integral term at the end of the last regulation
         self._daq_lock = threading.Lock()
         self._watchdog_late = 0.0
         self.on_cycle: Callable[[ControlLoop], None] | None = None  # test hook, loop thread
@@ -143,7 +186,18 @@ class ControlLoop:
 
     # --- the thread ------------------------------------------------------------------------
 
+    def _enter_realtime(self) -> None:
+        prio = self.config.realtime_priority
+        if prio <= 0 or not hasattr(os, "sched_setscheduler"):
+            return
+        try:  # pid 0 = the calling thread on Linux
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(prio, 99)))
+        except OSError as exc:
+            self.events.emit("config", f"loop runs without real-time priority: {exc}",
+                             severity="warning")
+
     def _run(self) -> None:
+        self._enter_realtime()
         self._next_deadline = self.cell.clock.now()
         try:
             while not self._stop.is_set():
@@ -192,6 +246,7 @@ class ControlLoop:
             self._raise(*sup.check_deadlines(t, 0))
 
         # read
+        read_t0 = time.perf_counter()
         try:
             volts = self.cell.daq.read_inputs()
         except DAQError as exc:
@@ -201,6 +256,10 @@ class ControlLoop:
             return
         sup.conditions &= ~(Alarm.DAQ_READ_ERROR | Alarm.DAQ_WRITE_ERROR)
         wake = time.perf_counter()  # compute time excludes the DAQ read (a card's own latency)
+        # Readings more than a period apart (periods missed before, or this read stalled)
+        # are not consecutive: a force step between them is no sign of a bad sensor, and the
+        # stall itself is reported as what it is (DEADLINE_MISSES / WATCHDOG).
+        consecutive = missed == 0 and wake - read_t0 < cfg.period_s
         fx, fy, fz_raw, roll, pitch, yaw = self.cell.channel_map.physical(volts)
 
         # supervise the inputs before anything uses them
@@ -225,6 +284,9 @@ class ControlLoop:
             if found_f:
                 sup.conditions |= found_f
                 self._raise(found_f, reason_f)
+            self._raise(*sup.check_force_jump(
+                force, sup.state is State.REGULATING and self._state_t >= cfg.ramp_s,
+                consecutive))
         in_contact = force > cfg.contact_threshold_n
 
         # sequencer (runs) and state machine
@@ -244,13 +306,43 @@ class ControlLoop:
             self._target = self._target_force()
             cg = math.cos(roll) * math.cos(pitch)
             ff = self._target * math.cos(tilt) - (weight + cfg.moving_mass_kg * G_ACC) * cg
+            feeding = (st is State.REGULATING and self.sequencer.active
+                       and self.sequencer.phase is Phase.FEEDING)
+            if feeding is not self._feeding:
+                self._feeding = feeding
+                self.controller.set_gains(self._feed_gains() if feeding else self.gains)
+            sat = self._sat_dir
+            if st is State.APPROACH:
+                if self._approach_init:
+                    self._approach_init = False
+                    self.controller.reset(initial_output=self._approach_start(ff))
+                if force > cfg.contact_threshold_n:
+                    # Accelerating (the reading is the tool's inertia) or touching: stop
+                    # pushing harder until contact is confirmed or the reading falls back.
+                    sat = 1
+                if force > cfg.approach_motion_n:
+                    if not self._sliding:
+                        self._sliding = True
+                        self.controller.pid.shift_integral(-cfg.approach_backoff_n)
+                elif force < 0.5 * cfg.approach_motion_n:
+                    self._sliding = False
             out = self.controller.update(self._target, force, dt, feedforward_n=ff,
-                                         saturated=self._sat_dir)
+                                         saturated=sat)
             u1, u2, u = out.u1_n, out.u2_n, out.u_n
             alloc = self.allocator.allocate(u)
             saturated = alloc.saturated
             self._sat_dir = alloc.saturation_direction
+            if self.hysteresis.active:
+                pd, pf = self.hysteresis.apply(alloc.p_rodless_mpa, alloc.p_rod_mpa)
+                alloc = alloc._replace(p_rodless_mpa=pd, p_rod_mpa=pf)
+            if st is State.REGULATING and self._state_t >= cfg.ramp_s:
+                self._bias_n = self.controller.pid.last_i
             self._raise(*sup.check_saturation(saturated and st is State.REGULATING, dt))
+            # In contact only: out of contact it is CONTACT_LOST, a warning (the piston
+            # extends until it finds the part again).
+            self._raise(*sup.check_force_error(
+                force, self._target,
+                st is State.REGULATING and self._state_t >= cfg.ramp_s and in_contact, dt))
             sup.check_contact(st is State.REGULATING, in_contact, dt)
             if sup.state in (State.FAULT, State.ESTOP):
                 alloc = self.allocator.retract()
@@ -259,6 +351,7 @@ class ControlLoop:
             sup.check_saturation(False, dt)
             sup.check_contact(False, False, dt)
             alloc = self.allocator.retract()
+            self.hysteresis.reset()
             if st is State.RETRACT and self._state_t < cfg.retract_ramp_s:
                 # Lift off gently: a step to the retract pressures slams the piston onto its
                 # inner stop (an inertial spike of ~80 N on the sensor). Faults skip this.
@@ -328,6 +421,28 @@ class ControlLoop:
         a = self._state_t / cfg.ramp_s
         return self._ramp_from + (setpoint - self._ramp_from) * a
 
+    def _feed_gains(self) -> FuzzyPIDGains:
+        s = self.config.feed_gain_scale
+        g = self.gains
+        return g if s == 1.0 else replace(g, kp=g.kp * s, k_u1=g.k_u1 * s)
+
+    def _approach_start(self, ff: float) -> float:
+        """Net force [N] the approach starts from: just below what holds the approach force.
+
+        ``ff`` is this cycle's feed-forward for the approach target. Never below the retract
+        force (that is where the valves are), and with neither a learned integral nor gravity
+        compensation (the feed-forward then lacks the tool weight) the retract force itself.
+        """
+        cfg = self.config
+        retract = self.allocator.retract().achieved_force_n
+        if self._bias_n is not None:
+            start = ff + self._bias_n - cfg.approach_start_margin_n
+        elif cfg.gravity_compensation:
+            start = ff - cfg.approach_start_margin_first_n
+        else:
+            return retract
+        return max(retract, start)
+
     def _advance_state(self, force: float, fz_raw: float, roll: float, pitch: float,
                        in_contact: bool) -> None:
         cfg = self.config
@@ -346,10 +461,31 @@ class ControlLoop:
                     self._tare.clear()
                 self._go(State.APPROACH, "preload done")
         elif st is State.APPROACH:
-            if in_contact:
+            self._contact_count = self._contact_count + 1 if in_contact else 0
+            if self._contact_count >= max(1, cfg.contact_confirm_cycles):
                 self._ramp_from = max(cfg.approach_force_n, min(force, cfg.setpoint_n))
                 self._go(State.REGULATING, f"contact at {force:.2f} N")
-        elif st is State.RETRACT and self._state_t >= cfg.retract_s:
+            elif self._state_t >= sup.limits.approach_timeout_s:
+                self._raise(Alarm.NO_CONTACT, (
+                    f"no contact found after {self._state_t:.1f} s of approach: is there a part "
+                    "under the tool, and is the robot at the start of its path?"))
+        elif st is State.RETRACT:
+            # The last three readings, judged by the smallest: when the piston reaches its
+            # inner stop (up to ~70 mm/s with a heavy tool, just at the end of retract_s) the
+            # sensor sees the tool's inertia for ~6 ms, up to ~30 N, and a 30 ms sample can
+            # land on it; a tool really left pressing on the part reads high in all three.
+            recent = self._retract_recent
+            recent.append(force if math.isfinite(force) else math.inf)
+            if len(recent) > 3:
+                del recent[0]
+            if self._state_t >= cfg.retract_s:
+                self._liftoff(min(recent))
+
+    def _liftoff(self, force: float) -> None:
+        found, reason = self.supervisor.check_liftoff(force, self.config.retract_s)
+        if found:
+            self._raise(found, reason)  # FAULT; the valves stay commanded to retract
+        else:
             self._go(State.IDLE, "retracted")
 
     def _go(self, new: State, why: str) -> None:
@@ -357,10 +493,15 @@ class ControlLoop:
         if sup.state is new or not sup.can(new):
             return
         if new is State.RETRACT:
+            self._retract_recent.clear()
             self._retract_from = (self._last_alloc.p_rodless_mpa, self._last_alloc.p_rod_mpa)
         if new is State.APPROACH:
-            # Start from the net force the retract state commands: no jump in the valves.
+            # Start from the net force the retract state commands: no jump in the valves. The
+            # first control update of the approach then picks the real start (_approach_start).
             self.controller.reset(initial_output=self.allocator.retract().achieved_force_n)
+            self._approach_init = True
+            self._contact_count = 0
+            self._sliding = False
         sup.transition(new)
         self._state_t = 0.0
         self._why = why
@@ -452,7 +593,7 @@ class ControlLoop:
                              setpoint_n=cmd.force_n, previous_n=old)
         elif isinstance(cmd, C.SetGains):
             self.gains = cmd.gains
-            self.controller.set_gains(cmd.gains)
+            self.controller.set_gains(self._feed_gains() if self._feeding else cmd.gains)
             self.events.emit("config", "controller gains changed", gains=repr(cmd.gains))
         elif isinstance(cmd, C.SetConfig):
             self._set_config(cmd.changes)
@@ -515,8 +656,12 @@ class ControlLoop:
                 cfg.limits = self.supervisor.limits
             elif k in names:
                 setattr(cfg, k, v)
+                if k in ("tool_weight_n", "moving_mass_kg", "gravity_compensation",
+                         "allocation"):
+                    self._bias_n = None  # the learned integral no longer applies
                 if k == "allocation":
                     self.allocator = Allocator(v)
+                    self.hysteresis = HysteresisCompensator(v)
                     self.controller.output_limits = self.allocator.force_range()
             else:
                 raise ValueError(f"unknown or fixed loop parameter {k!r}")

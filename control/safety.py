@@ -40,6 +40,10 @@ class Alarm(IntFlag):
     CONTACT_LOST = 1 << 12  # warning: regulating but no contact
     WATCHDOG = 1 << 13  # loop did not run in time (raised by the host's watchdog)
     LOOP_DIED = 1 << 14  # the loop thread/process stopped with an error
+    FORCE_SENSOR_IMPLAUSIBLE = 1 << 15  # force jumped more than physics allows in one cycle
+    LIFTOFF_FAILED = 1 << 16  # still pressing on the part after the retract time
+    FORCE_ERROR = 1 << 17  # force held far off its target while regulating
+    NO_CONTACT = 1 << 18  # approach found no part within its time
 
 
 # Warnings are shown and recorded but do not stop the cell.
@@ -61,6 +65,13 @@ ALARM_TEXT: dict[Alarm, str] = {
     Alarm.CONTACT_LOST: "contact lost while regulating",
     Alarm.WATCHDOG: "control loop did not run in time; watchdog retracted the tool",
     Alarm.LOOP_DIED: "control loop stopped with an error",
+    Alarm.FORCE_SENSOR_IMPLAUSIBLE: "force reading jumped more than a real contact force can "
+                                    "(sensor signal dropping out)",
+    Alarm.LIFTOFF_FAILED: "tool still pressing on the part after retracting: a valve or the "
+                          "air supply is not following its command",
+    Alarm.FORCE_ERROR: "contact force held far from its target: the valves or the air supply "
+                       "cannot deliver what the controller commands",
+    Alarm.NO_CONTACT: "no contact found: the approach reached no part",
 }
 
 
@@ -97,6 +108,22 @@ class SafetyLimits:
     deadline_miss_limit: int = 5  # missed periods within the window -> fault
     deadline_window_s: float = 10.0
     contact_lost_s: float = 0.5
+    # While regulating (after the contact ramp) a real contact force through the compliant
+    # pad changes by < 1.3 N per 30 ms cycle (simulated worst case over seeds and setpoints
+    # 0.5-8 N); a larger step is the signal, not the force (e.g. a channel dropping to 0 V).
+    force_jump_max_n: float = 5.0
+    # At the end of RETRACT the tool must be off the part (measured < 0.05 N in normal runs);
+    # more than this means the actuator did not follow the retract command.
+    liftoff_max_n: float = 1.0
+    # While regulating past the contact ramp, |force - target| above ``force_error_max_n``
+    # for ``force_error_s`` is a fault: the controller has had time to correct and could
+    # not (e.g. the air supply down to 0.3 MPa leaves the tool pressing 8-9 N for a 2.5 N
+    # target, under the 10 N limit). Normal runs stay within 0.6 N (docs/control.md).
+    force_error_max_n: float = 2.0
+    force_error_s: float = 0.6
+    # APPROACH that finds no contact in this time is a fault: no part under the tool (or the
+    # robot is not where it should be). A normal approach takes 4-6 s (docs/control.md).
+    approach_timeout_s: float = 20.0
 
 
 class Supervisor:
@@ -114,6 +141,8 @@ class Supervisor:
         self._sat_s = 0.0
         self._miss_times: list[float] = []
         self._no_contact_s = 0.0
+        self._prev_force = math.nan
+        self._off_target_s = 0.0
 
     @property
     def alarms(self) -> int:
@@ -155,6 +184,7 @@ class Supervisor:
         self._sat_s = 0.0
         self._miss_times.clear()
         self._same_counts = [0, 0, 0]
+        self._prev_force = math.nan
         self.state = State.IDLE
         return None
 
@@ -197,6 +227,48 @@ class Supervisor:
         if force_n > self.limits.force_max_n:
             return Alarm.OVERFORCE, (f"contact force {force_n:.2f} N above the maximum "
                                      f"{self.limits.force_max_n:.2f} N")
+        return Alarm.NONE, ""
+
+    def check_force_jump(self, force_n: float, steady: bool,
+                         consecutive: bool = True) -> tuple[Alarm, str]:
+        """Fault when the force steps by more than ``force_jump_max_n`` between two cycles
+        of steady regulation (``steady``: REGULATING and past the contact ramp).
+        ``consecutive`` False (the reading comes more than a period after the previous one)
+        restarts the comparison from this reading."""
+        prev, self._prev_force = self._prev_force, (force_n if steady else math.nan)
+        if not (steady and consecutive) or not (math.isfinite(prev) and math.isfinite(force_n)):
+            return Alarm.NONE, ""
+        step = force_n - prev
+        if abs(step) > self.limits.force_jump_max_n:
+            return Alarm.FORCE_SENSOR_IMPLAUSIBLE, (
+                f"force reading jumped {step:+.2f} N in one cycle ({prev:.2f} -> {force_n:.2f} N;"
+                f" limit {self.limits.force_jump_max_n:.1f} N): the sensor signal is dropping "
+                "out or the tool hit something")
+        return Alarm.NONE, ""
+
+    def check_force_error(self, force_n: float, target_n: float, steady: bool,
+                          dt: float) -> tuple[Alarm, str]:
+        """Fault when the force stays more than ``force_error_max_n`` off its target for
+        ``force_error_s`` of steady regulation."""
+        err = force_n - target_n
+        if not steady or not abs(err) > self.limits.force_error_max_n:
+            self._off_target_s = 0.0
+            return Alarm.NONE, ""
+        self._off_target_s += dt
+        if self._off_target_s >= self.limits.force_error_s:
+            return Alarm.FORCE_ERROR, (
+                f"contact force {force_n:.2f} N held {err:+.2f} N off its target "
+                f"{target_n:.2f} N for {self._off_target_s:.1f} s: the valves or the air "
+                "supply cannot deliver the commanded pressures")
+        return Alarm.NONE, ""
+
+    def check_liftoff(self, force_n: float, retract_s: float) -> tuple[Alarm, str]:
+        """At the end of RETRACT: fault if the tool still presses on the part."""
+        if math.isfinite(force_n) and force_n > self.limits.liftoff_max_n:
+            return Alarm.LIFTOFF_FAILED, (
+                f"tool still pressing {force_n:.2f} N on the part after retracting for "
+                f"{retract_s:.1f} s (limit {self.limits.liftoff_max_n:.1f} N): a valve or the "
+                "air supply is not following its command")
         return Alarm.NONE, ""
 
     def check_saturation(self, saturated: bool, dt: float) -> tuple[Alarm, str]:

@@ -6,6 +6,12 @@ on a virtual clock, so a 9-minute stage takes seconds and a seed gives the same 
 Steady contact samples are those taken while the robot feeds along the path with the force
 target at the stage's setpoint: the first-contact transients (approach, contact, ramp and
 settling) are excluded from the accuracy figures and reported as the overshoot instead.
+
+The accuracy figures use the loop's own measured force (what the HMI shows). ``true_force``
+repeats them with the simulator's true normal contact force at the same instants (what the
+part feels): the two differ by sensor noise and inertia, and, with gravity compensation
+off, by the tool weight the loop no longer removes (the loop then regulates a wrong
+measurement well, so only ``true_force`` shows the damage).
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ class SimulateOptions:
     period_ms: float = 30.0
     preset: str = "tuned"
     max_sim_s: float = 4 * 3600.0
+    cycles: int | None = None  # override every stage's number of cycles (benchmarks, tests)
 
 
 def validate(opts: SimulateOptions) -> None:
@@ -51,6 +58,8 @@ def validate(opts: SimulateOptions) -> None:
         raise ValueError(f"--controller must be fuzzy-pid or pid, got {opts.controller!r}")
     if opts.preset not in PRESETS:
         raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {opts.preset!r}")
+    if opts.cycles is not None and not (isinstance(opts.cycles, int) and opts.cycles >= 1):
+        raise ValueError(f"cycles must be a positive integer, got {opts.cycles!r}")
 
 
 def build_loop(opts: SimulateOptions, stages: tuple[StageSpec, ...] | None = None,
@@ -69,14 +78,19 @@ def build_loop(opts: SimulateOptions, stages: tuple[StageSpec, ...] | None = Non
 def run(opts: SimulateOptions) -> dict[str, Any]:
     validate(opts)
     stages = PAPER_STAGES if opts.stage is None else (PAPER_STAGES[opts.stage - 1],)
+    if opts.cycles is not None:
+        stages = tuple(replace(st, cycles=opts.cycles) for st in stages)
     loop = build_loop(opts)
     reader = loop.ring.reader()
     chunks: list[np.ndarray] = []
     feeding: list[bool] = []
+    true_fn: list[float] = []
     dropped = 0
+    sim = loop.cell.sim
 
     def on_cycle(lp: ControlLoop) -> None:
         feeding.append(lp.sequencer.phase is Phase.FEEDING)
+        true_fn.append(float(sim.fn) if sim is not None else math.nan)
 
     loop.on_cycle = on_cycle
     loop.submit(StartRun(1, stages))
@@ -102,11 +116,23 @@ def run(opts: SimulateOptions) -> dict[str, Any]:
     sim_s = loop.cell.clock.now() - sim_t0
     rows = np.concatenate(chunks) if chunks else np.zeros(0)
     flags = np.array(feeding[: len(rows)], dtype=bool)
-    return summarize(rows, flags, loop, wall, sim_s, dropped)
+    return summarize(rows, flags, loop, wall, sim_s, dropped,
+                     true_force=np.array(true_fn[: len(rows)], dtype=float))
+
+
+def accuracy(err: np.ndarray) -> dict[str, float | None]:
+    """RMS, max |e| and the fractions within ±0.5 N and ±0.2 N of an error array [N]."""
+    if not err.size:
+        return {"rms_error_n": None, "max_abs_error_n": None, "within_0_5n": None,
+                "within_0_2n": None}
+    a = np.abs(err)
+    return {"rms_error_n": _f(np.sqrt(np.mean(err**2))), "max_abs_error_n": _f(np.max(a)),
+            "within_0_5n": _f(np.mean(a <= 0.5)), "within_0_2n": _f(np.mean(a <= 0.2))}
 
 
 def summarize(rows: np.ndarray, feeding: np.ndarray, loop: ControlLoop, wall_s: float,
-              sim_s: float, dropped: int) -> dict[str, Any]:
+              sim_s: float, dropped: int,
+              true_force: np.ndarray | None = None) -> dict[str, Any]:
     reg = rows["state"] == int(State.REGULATING)
     contact = reg & (rows["in_contact"] == 1)
     steady = contact & feeding & (np.abs(rows["target_n"] - rows["setpoint_n"]) < 1e-9)
@@ -115,6 +141,10 @@ def summarize(rows: np.ndarray, feeding: np.ndarray, loop: ControlLoop, wall_s: 
     stats = loop.stats.snapshot()
     result = loop.sequencer.last_result
     target = float(np.median(rows["setpoint_n"][reg])) if reg.any() else float("nan")
+    true_block: dict[str, Any] | None = None
+    if true_force is not None and len(true_force) == len(rows) and np.isfinite(true_force).any():
+        true_block = accuracy(rows["setpoint_n"][steady] - true_force[steady])
+        true_block["first_contact_overshoot_n"] = _f(first_contact_overshoot(rows, true_force))
     return {
         "samples": len(rows),
         "contact_samples": int(contact.sum()),
@@ -133,6 +163,7 @@ def summarize(rows: np.ndarray, feeding: np.ndarray, loop: ControlLoop, wall_s: 
         "wall_time_s": _f(wall_s),
         "realtime_factor": _f(sim_s / wall_s) if wall_s > 0 else None,
         "dropped_samples": int(dropped),
+        "true_force": true_block,
         "loop": {
             "period_ms": loop.config.period_s * 1000.0,
             "cycles": stats.cycles,
@@ -144,8 +175,12 @@ def summarize(rows: np.ndarray, feeding: np.ndarray, loop: ControlLoop, wall_s: 
     }
 
 
-def first_contact_overshoot(rows: np.ndarray) -> float:
-    """Largest force above the setpoint in the transient after each APPROACH -> contact."""
+def first_contact_overshoot(rows: np.ndarray, force: np.ndarray | None = None) -> float:
+    """Largest force above the setpoint in the transient after each APPROACH -> contact.
+
+    ``force``: the force to judge (default the loop's measured ``force_n``), one per row.
+    """
+    fn = rows["force_n"] if force is None else force
     st = rows["state"]
     worst = 0.0
     starts = np.flatnonzero((st[1:] == int(State.REGULATING)) & (st[:-1] == int(State.APPROACH)))
@@ -156,10 +191,11 @@ def first_contact_overshoot(rows: np.ndarray) -> float:
                 abs(rows["target_n"][j] - rows["setpoint_n"][j]) > 1e-9:
             j += 1
         end = min(len(rows), j + 34)
-        seg = rows[i:end]
-        seg = seg[seg["state"] == int(State.REGULATING)]
-        if len(seg):
-            worst = max(worst, float(np.max(seg["force_n"] - seg["setpoint_n"])))
+        seg = slice(i, end)
+        keep = rows["state"][seg] == int(State.REGULATING)
+        if keep.any():
+            over = fn[seg][keep] - rows["setpoint_n"][seg][keep]
+            worst = max(worst, float(np.max(over)))
     return worst
 
 

@@ -162,3 +162,24 @@ def test_watchdog_retracts_when_the_loop_stalls():
     # The watchdog's own write (the retract command) came before the loop woke up again.
     assert writes and writes[0] == pytest.approx(retract_volts(loop))
     assert loop.supervisor.faults & Alarm.WATCHDOG
+
+
+def test_enable_with_no_part_under_the_tool_faults_no_contact():
+    # The robot holds the tool 100 mm above the part: far beyond the piston's stroke. The
+    # approach must neither declare contact on the tool's own inertia nor wait for ever.
+    loop = make_loop(seed=1)
+    loop.run_for(1.0)
+    loop.cell.robot.move_to(125.0, 100.0, lift_mm=100.0)
+    loop.run_for(until=lambda lp: not lp.cell.robot.pose().moving, max_cycles=3000)
+    loop.submit(C.Enable())
+    states = []
+    loop.on_cycle = lambda lp: states.append(lp.state)
+    limit = loop.config.limits.approach_timeout_s
+    loop.run_for(limit + 5.0, until=lambda lp: lp.state is State.FAULT)
+    assert State.REGULATING not in states  # no false contact on the way out
+    assert loop.state is State.FAULT
+    assert loop.supervisor.faults & Alarm.NO_CONTACT
+    assert "no contact found" in loop.supervisor.reason
+    assert states.count(State.APPROACH) * loop.config.period_s == pytest.approx(limit, abs=0.1)
+    last = loop.ring.latest()
+    assert (last["v_rodless"], last["v_rod"]) == pytest.approx(retract_volts(loop))

@@ -9,7 +9,16 @@ source, not a flow valve:
 * repeatability: an offset drawn from the valve's seeded rng, uniform in
   ±``valve_repeatability_fs``·F.S., re-drawn when the set pressure moves by more than the
   backlash width since the last draw (a small correction keeps the offset, as the pilot's
-  dead band does);
+  dead band does). A new draw never moves the output against the move that caused it
+  ("monotone landing"): the regulator only supplies air while its output is below the set
+  pressure and only exhausts while it is above, so a higher set point cannot end at a lower
+  output. If the draw would, the regulator finds its output already acceptable for the new
+  set point and does not act (the output target stays; the offset is re-expressed relative
+  to the new set point, still within ±bound). Datasheet meaning: repeatability is the
+  scatter between approaches to the same set point *from the same direction* (direction
+  differences are the separate hysteresis figure); an unconstrained draw would let a small
+  upward move land the output below where it was, i.e. reach its new value from above.
+  ``Valve.monotone_landing = False`` restores the unconstrained draw (for comparisons);
 * linearity: a fixed smooth curve per valve, zero at both range ends;
 * dead time then a first-order lag (``valve_tau_s``) towards that static target, capped by
   the supply pressure (a regulator cannot output more than it is fed).
@@ -31,6 +40,8 @@ from control.sim.params import SimParams
 
 class Valve:
     """Static behaviour and output state of one valve (pressures gauge, Pa)."""
+
+    monotone_landing: bool = True  # see the module docstring; False = the unconstrained draw
 
     def __init__(self, params: SimParams, rng: random.Random, name: str) -> None:
         self.name = name
@@ -54,13 +65,14 @@ class Valve:
         self._anchor_pa = 0.0  # set pressure at the last repeatability draw
         self.offset_pa = 0.0  # current repeatability offset
         self.target_pa = 0.0  # static output the lag tends to (after the dead time)
+        self._last_static_pa = 0.0  # static target returned by the last command
         self.output_pa = 0.0  # regulated output pressure, gauge
         self.stuck = False  # fault: the output stays where it is
 
     def preset(self, p_pa: float) -> None:
         """Start at a steady output ``p_pa`` [Pa gauge], as if last commanded to it."""
         self.backlash_pa = self._anchor_pa = p_pa
-        self.target_pa = self.output_pa = p_pa
+        self.target_pa = self.output_pa = self._last_static_pa = p_pa
 
     def set_pressure(self, volts: float) -> float:
         """Command volts -> set pressure [Pa gauge], clamped to the valve's 0-10 V input."""
@@ -84,13 +96,24 @@ class Valve:
         elif p_set < self.backlash_pa - h:
             self.backlash_pa = p_set + h
         if abs(p_set - self._anchor_pa) > 2.0 * h:
-            self.offset_pa = self._rng.uniform(-self.rep_bound, self.rep_bound)
+            r = self._rng.uniform(-self.rep_bound, self.rep_bound)
+            if self.monotone_landing:
+                # The output may not move against the move: keep the previous target if
+                # the draw would land behind it (the offset stays within ±bound: see below).
+                p = self.backlash_pa
+                hold = self._last_static_pa - p - self.linearity_error(p)
+                r = max(r, hold) if p_set > self._anchor_pa else min(r, hold)
+                r = min(self.rep_bound, max(-self.rep_bound, r))
+            self.offset_pa = r
             self._anchor_pa = p_set
         if p_set < self.p_min:
+            self._last_static_pa = 0.0
             return 0.0  # below the settable range the valve exhausts completely
         p = self.backlash_pa
         target = p + self.linearity_error(p) + self.offset_pa
-        return min(self.fs, max(0.0, target))
+        target = min(self.fs, max(0.0, target))
+        self._last_static_pa = target
+        return target
 
     def static_error(self, volts: float) -> float:
         """Command and return target − ideal set pressure [Pa] (tests, characterisation)."""

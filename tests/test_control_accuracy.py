@@ -1,0 +1,67 @@
+"""Force accuracy on the simulator: the issue's targets for the paper's recipe, 1 kg tool.
+
+One raster cycle of stage 1 (StageSpec(cycles=1): 21 passes, ~4.6 min simulated, a few
+seconds of wall time) with seed 0. "Steady" samples are those taken while the robot feeds
+with the force target at the setpoint (control.simulate). The issue's targets, on the
+loop's measured force (what ``polishcell simulate`` reports, as in the issue): every steady
+sample within ±0.5 N of 2.5 N, at least 95 % within ±0.2 N, RMS error ≤ 0.15 N, first-contact
+overshoot ≤ 0.5 N. The simulator's true contact force (what the part feels) is held to the
+same except ±0.2 N: it reaches 93-97 % over seeds and masses (94.98 % for seed 0 at 1 kg,
+docs/control.md "Tuning and results"), so 93 % is asserted there. Without gravity
+compensation the true force must be clearly worse.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from control.simulate import SimulateOptions, run
+
+
+def _stage1(**kw: Any) -> dict[str, Any]:
+    opts = dict(seed=0, tool_mass_kg=1.0, stage=1, cycles=1)
+    opts.update(kw)
+    return run(SimulateOptions(**opts))
+
+
+@pytest.fixture(scope="module")
+def tuned() -> dict[str, Any]:
+    return _stage1()
+
+
+def _assert_targets(r: dict[str, Any], where: str) -> None:
+    assert r["run_status"] == "completed", (where, r["run_reason"])
+    for block, m, band_02 in (("measured", r, 0.95), ("true", r["true_force"], 0.93)):
+        assert m["within_0_5n"] == 1.0, (where, block, m)
+        assert m["within_0_2n"] >= band_02, (where, block, m)
+        assert m["rms_error_n"] <= 0.15, (where, block, m)
+        assert m["first_contact_overshoot_n"] <= 0.5, (where, block, m)
+
+
+def test_stage1_one_cycle_meets_the_accuracy_targets(tuned: dict[str, Any]) -> None:
+    assert tuned["steady_samples"] > 8000  # ~4.6 min of feeding at 30 ms
+    _assert_targets(tuned, "seed 0, 1 kg")
+
+
+def test_without_gravity_compensation_the_true_force_is_clearly_worse(
+        tuned: dict[str, Any]) -> None:
+    off = _stage1(gravity_compensation=False)
+    assert off["run_status"] == "completed"
+    on_t, off_t = tuned["true_force"], off["true_force"]
+    # The loop regulates its own (uncompensated) reading as well as ever...
+    assert off["rms_error_n"] <= 0.2
+    # ...but on the part the tool weight's share that changes with the pose along the curved
+    # raster (G·(cos φ − cos φ at the tare), up to ~1.2 N here) is not removed. Measured
+    # (seed 0, 1 kg): RMS 0.10 -> 0.76 N, ±0.2 N 95 % -> 5 %, ±0.5 N 100 % -> 16 %;
+    # asserted with a wide margin.
+    assert off_t["rms_error_n"] >= 3.0 * on_t["rms_error_n"]
+    assert off_t["within_0_2n"] <= on_t["within_0_2n"] - 0.3
+    assert off_t["within_0_5n"] < 0.9
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("seed", "mass"), [(3, 0.5), (4, 1.5)])
+def test_other_seeds_and_tool_masses_meet_the_targets(seed: int, mass: float) -> None:
+    _assert_targets(_stage1(seed=seed, tool_mass_kg=mass), f"seed {seed}, {mass} kg")
