@@ -3,6 +3,11 @@
 Start-up order: database (migrations to head, seed recipe, mark interrupted runs aborted) →
 loop host (thread or child process) → recorder, event sink, telemetry hub, 3D view.
 Shutdown runs it backwards, with the valves put in the retract state first.
+
+Security (docs/security.md): every route declares who may call it (server.auth.deps);
+``AuditMiddleware`` records every state-changing request; ``SecurityHeadersMiddleware`` adds
+CSP and friends; CORS is off unless ``cors_origins`` is set; a server bound to a non-loopback
+address refuses to start without an admin.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
@@ -21,16 +27,36 @@ from control import commands as C
 from control.fuzzy_pid import PRESETS
 from control.loop import G_ACC, LoopConfig
 from control.safety import SafetyLimits
+from server import logredact
+from server.audit import AuditMiddleware, AuditTrail
+from server.auth.principal import Authenticator
+from server.auth.ratelimit import LoginRateLimiter
 from server.db import runs as run_repo
 from server.db.errors import ConflictError, NotFoundError
-from server.db.events import record_event
 from server.db.recipes import seed_default_recipes
 from server.db.session import Database
 from server.eventsink import EventSink
 from server.hosting import LoopSpec, make_host
 from server.hub import TelemetryHub
-from server.recorder import Recorder
-from server.routers import control, events, live, recipes, run_control, runs
+from server.recorder import Recorder, replay_spill_dir
+from server.routers import (
+    audit,
+    auth,
+    control,
+    docs,
+    events,
+    faults,
+    live,
+    pages,
+    recipe_io,
+    recipes,
+    run_control,
+    runs,
+    users,
+    viewer_proxy,
+)
+from server.schemas.common import validation_error_response
+from server.security import SecurityHeadersMiddleware, check_startup, install_cors
 from server.settings import Settings
 from server.status import CellInfo, build_status
 
@@ -47,7 +73,8 @@ def loop_spec(settings: Settings) -> LoopSpec:
                    "tool_mass_kg": settings.sim_tool_mass_kg}
     config = LoopConfig(period_s=settings.period_s,
                         tool_weight_n=settings.sim_tool_mass_kg * G_ACC,
-                        limits=SafetyLimits(force_max_n=settings.force_max_n))
+                        limits=SafetyLimits(force_max_n=settings.force_max_n),
+                        realtime_priority=settings.loop_realtime_priority)
     return LoopSpec(backend=settings.backend, backend_options=options,
                     channel_map_file=str(settings.channel_map_file)
                     if settings.channel_map_file else None,
@@ -56,11 +83,22 @@ def loop_spec(settings: Settings) -> LoopSpec:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings.load()
+    logredact.install()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         db = Database(settings.database_url or "")
         db.upgrade()
+        # Samples spilled to disk by a server that stopped during a storage outage go in
+        # first, so that the interrupted runs below end at their real last sample.
+        spill_dir = settings.data_dir.expanduser().resolve() / "spill"
+        replay_spill_dir(db, spill_dir, cell_id=settings.cell_id)
+        authenticator = Authenticator(db, settings)
+        # Backstop for servers not started by ``polishcell serve`` (which checks first).
+        check_startup(settings, authenticator.admin_exists())
+        if not authenticator.admin_exists():
+            log.warning("no admin user yet: nobody can log in. Create one with "
+                        "`polishcell users add <name> --role admin`")
         with db.transaction() as s:
             seed_default_recipes(s)
             aborted = run_repo.mark_interrupted_runs_aborted(s, settings.cell_id)
@@ -68,18 +106,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.warning("runs %s were interrupted and are now marked aborted", aborted)
         spec = loop_spec(settings)
         host = make_host(spec, settings.loop_hosting)
-        recorder = Recorder(db, host.ring.reader(), settings.recorder_flush_s)
+        recorder = Recorder(db, host.ring.reader(), settings.recorder_flush_s,
+                            spill_dir=spill_dir, cell_id=settings.cell_id)
         info = CellInfo(host, settings.period_s)
         sink = EventSink(db, host, info, settings.cell_id)
         hub = TelemetryHub(host.ring, host.events, settings.period_s,
                            status=lambda: build_status(info), max_queue=settings.ws_queue_max,
                            max_backlog_s=settings.ws_max_backlog_s)
         info.dropped = lambda: {"recorder": recorder.stats().dropped_by_ring}
-
-        def audit(action: str, data: dict[str, Any]) -> None:
-            with db.transaction() as s:
-                record_event(s, cell_id=settings.cell_id, kind="audit",
-                             message=f"{action}", data=data)
+        info.storage = recorder.storage_status
 
         app.state.settings = settings
         app.state.db = db
@@ -87,7 +122,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.recorder = recorder
         app.state.sink = sink
         app.state.hub = hub
-        app.state.audit = audit
+        app.state.audit = AuditTrail(db, settings.cell_id)
+        app.state.auth = authenticator
+        app.state.login_limiter = LoginRateLimiter(settings.login_max_failures,
+                                                   settings.login_window_s)
         app.state.controller = {"preset": spec.config.preset,
                                 "gains": PRESETS[spec.config.preset]}
         app.state.viz = None
@@ -109,6 +147,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             # Valves to the retract state first; then the consumers, whose ring readers must
             # be gone before a process host can release its shared memory.
             host.submit(C.Retract())
+            if getattr(app.state, "viewer_http", None) is not None:
+                await app.state.viewer_http.aclose()
             if app.state.viz is not None:
                 app.state.viz.stop()
             await hub.stop()
@@ -122,9 +162,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                             reason="server shut down during the run")
             db.dispose()
 
+    # The OpenAPI document and pages are served by server.routers.docs, behind a login.
     app = FastAPI(title="polishcell", version="0.1.0", lifespan=lifespan,
+                  docs_url=None, redoc_url=None, openapi_url=None,
                   description="Supervisory API of a robotic polishing cell's force actuator. "
-                              "Units are SI unless the field name says otherwise.")
+                              "Units are SI unless the field name says otherwise. "
+                              "Authentication: HMI session cookie (+ X-CSRF-Token on "
+                              "writes) or `Authorization: Bearer pc_...`; see "
+                              "docs/security.md.")
+    # Outermost last: headers on everything, audit inside them, CORS (if any) outside.
+    app.add_middleware(AuditMiddleware)
+    app.add_middleware(SecurityHeadersMiddleware)
+    install_cors(app, settings)
+
+    app.add_exception_handler(RequestValidationError, validation_error_response)  # NaN-safe 422
 
     @app.exception_handler(NotFoundError)
     async def _not_found(_: Request, exc: NotFoundError) -> JSONResponse:
@@ -134,12 +185,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _conflict(_: Request, exc: ConflictError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=409)
 
+    app.include_router(auth.router, prefix="/api/v1")
     app.include_router(control.router, prefix="/api/v1")
     app.include_router(run_control.router, prefix="/api/v1")
     app.include_router(live.router, prefix="/api/v1")
     app.include_router(live.health_router)
-    for module in (recipes, runs, events):
+    for module in (recipes, runs, events, audit, users):
         app.include_router(module.router, prefix="/api/v1")
+    for module in (faults, recipe_io):  # sim fault injection (engineer-only); recipe files
+        app.include_router(module.router, prefix="/api/v1")
+    app.include_router(viewer_proxy.router)
+    app.include_router(docs.router)
+    if WEB_DIR.is_dir():
+        app.include_router(pages.router)  # "/" for logged-in browsers, else the login page
     if UPLOT_DIR.is_dir():
         app.mount("/vendor/uplot", StaticFiles(directory=UPLOT_DIR), name="uplot")
     if WEB_DIR.is_dir():

@@ -1,4 +1,5 @@
-"""``polishcell`` command line: serve the cell, simulate a recipe, manage the database.
+"""``polishcell`` command line: serve the cell, simulate a recipe, manage the database,
+users and API tokens (``users``/``tokens``: server.cli_auth).
 
 Every bad option ends with a one-line reason on stderr and a non-zero exit, never a trace.
 """
@@ -7,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -63,14 +66,44 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from server.app import create_app
+    from server.malloc import limit_arenas
+    from server.security import StartupRefused, check_startup
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
                                    ("viewer_port", args.viewer_port)) if v is not None}
-    settings = _settings(args, **overrides)
-    app = create_app(settings)  # type: ignore[arg-type]
-    uvicorn.run(app, host=settings.host, port=settings.port,  # type: ignore[attr-defined]
-                log_level=settings.log_level, ws_max_size=64 * 1024)  # type: ignore[attr-defined]
+    settings: Any = _settings(args, **overrides)
+    try:
+        admin = _admin_exists(settings)
+        check_startup(settings, admin)
+    except StartupRefused as exc:
+        print(f"polishcell serve: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # a database that cannot be opened: one line, non-zero
+        print(f"polishcell serve: {type(exc).__name__}: {exc}".splitlines()[0], file=sys.stderr)
+        return 1
+    if not admin:
+        print("polishcell serve: no admin user yet, so nobody can log in. Create one with: "
+              "polishcell users add admin --role admin", file=sys.stderr)
+    if os.environ.get("MALLOC_ARENA_MAX") is None:  # an explicit setting wins
+        limit_arenas(2)  # before uvicorn starts its threads (server/malloc.py)
+    app = create_app(settings)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                ws_max_size=64 * 1024, proxy_headers=True,
+                forwarded_allow_ips=settings.forwarded_allow_ips)
     return 0
+
+
+def _admin_exists(settings: Any) -> bool:
+    from server.db import users as user_repo
+    from server.db.session import Database
+
+    db = Database(settings.database_url)
+    try:
+        db.upgrade()
+        with db.session() as s:
+            return user_repo.count_active_admins(s) > 0
+    finally:
+        db.dispose()
 
 
 def _cmd_db(args: argparse.Namespace) -> int:
@@ -125,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("db_command", choices=["upgrade", "current"])
     d.add_argument("--config", default=None, help="TOML settings file")
     d.set_defaults(func=_cmd_db)
+
+    from server.cli_auth import add_commands
+
+    add_commands(sub, _Parser, _settings)
     return p
 
 

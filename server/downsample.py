@@ -55,8 +55,17 @@ def _bucket_extremes(values: Sequence[np.ndarray], n: int, n_buckets: int) -> np
         # over a real sample, and a padded index is clamped back onto that sample.
         padded = np.concatenate([v, np.full(pad, v[-1])]) if pad else v
         grid = padded.reshape(n_buckets, size)
-        picks.append(base + np.argmin(grid, axis=1))
-        picks.append(base + np.argmax(grid, axis=1))
+        nan = np.isnan(grid)
+        if nan.any():
+            # A faulted sensor's samples hold NaN, which argmin/argmax would pick over every
+            # real extreme: take the extremes of the valid values, plus the bucket's first
+            # NaN so the plot shows the gap.
+            picks.append(base + np.argmin(np.where(nan, np.inf, grid), axis=1))
+            picks.append(base + np.argmax(np.where(nan, -np.inf, grid), axis=1))
+            picks.append((base + np.argmax(nan, axis=1))[nan.any(axis=1)])
+        else:
+            picks.append(base + np.argmin(grid, axis=1))
+            picks.append(base + np.argmax(grid, axis=1))
     idx = np.unique(np.concatenate(picks))
     return np.minimum(idx, n - 1) if pad else idx
 

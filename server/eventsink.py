@@ -2,29 +2,53 @@
 
 A daemon thread reads the host's ``EventLog`` from its own cursor every ``poll_s`` and
 writes: state changes and configuration changes as events, alarms into the alarms table
-(raise, clear), run and stage progress into the runs tables. A database error is logged and
-the batch retried on the next pass; nothing here can stop the loop.
+(raise, clear), run and stage progress into the runs tables. Nothing here can stop the loop.
+
+Storage faults (docs/reliability.md): when the database cannot take the batch (locked,
+read-only, full, unreachable: any error that is not about one event's own data) the cursor
+stays and the whole batch is retried on the next pass, so nothing is lost while the loop's
+``EventLog`` holds it (4096 events). Only an event whose own data is refused (an integrity
+or data error, a repository conflict) is dropped, and logged. Every record carries the
+time the *loop* emitted the event, not the time it was stored, so an outage does not shift
+run ends, stage boundaries or alarms to the moment storage came back.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import (
+    DataError,
+    DBAPIError,
+    IntegrityError,
+    NotSupportedError,
+    ProgrammingError,
+)
 
 from control.events import Event
 from server.db import events as ev_repo
 from server.db import runs as run_repo
 from server.db.errors import RepositoryError
-from server.db.session import Database
+from server.db.session import Database, release_traceback
 from server.hosting import ProcessHost, ThreadHost
 from server.status import CellInfo
 
 log = logging.getLogger("polishcell.events")
 
 RUN_STATUS = {"running", "held", "completed", "stopped", "faulted"}
+
+
+def is_storage_error(exc: BaseException) -> bool:
+    """True when the database could not take the write at all (retry later), False when
+    this event's own data was refused or the event is malformed (drop it)."""
+    if isinstance(exc, (IntegrityError, DataError, ProgrammingError, NotSupportedError)):
+        return False
+    # OperationalError (locked, disk full, I/O, connection lost), InternalError (PostgreSQL:
+    # read-only transaction), InterfaceError, and the generic DatabaseError.
+    return isinstance(exc, (DBAPIError, OSError))
 
 
 class EventSink:
@@ -38,6 +62,7 @@ class EventSink:
         self.cursor = host.events.last_seq
         self.written = 0
         self.errors = 0
+        self.failing = False  # the last attempt failed on the database
         self.current_run: int | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="event-sink", daemon=True)
@@ -62,68 +87,80 @@ class EventSink:
             with self.db.transaction() as s:
                 for ev in pending:
                     self._write(s, ev)
-        except OperationalError as exc:  # database unavailable: keep the cursor, retry
-            self.errors += 1
-            log.warning("could not store %d loop events: %s", len(pending), exc)
-            return
-        except Exception:
+        except Exception as exc:
+            release_traceback(exc)  # frees the failed connection now (server.db.session)
+            if is_storage_error(exc):  # database unavailable: keep the cursor, retry
+                self.errors += 1
+                if not self.failing:
+                    log.warning("could not store %d loop events (will retry): %s",
+                                len(pending), exc)
+                self.failing = True
+                return
             # One event is bad (e.g. refers to a run that does not exist): store the others.
             for ev in pending:
                 try:
                     with self.db.transaction() as s:
                         self._write(s, ev)
-                except OperationalError:
+                except Exception as exc1:
+                    release_traceback(exc1)
                     self.errors += 1
-                    return
-                except Exception as exc:
-                    self.errors += 1
-                    log.warning("dropping loop event %s (%s): %s", ev.seq, ev.message, exc)
+                    if is_storage_error(exc1):
+                        self.failing = True
+                        return
+                    log.warning("dropping loop event %s (%s): %s", ev.seq, ev.message, exc1)
+                else:
+                    self.written += 1
                 self.cursor = ev.seq
             return
+        if self.failing:
+            log.info("storing loop events again (%d written now)", len(pending))
+            self.failing = False
         self.cursor = pending[-1].seq
         self.written += len(pending)
 
     def _write(self, s: Any, ev: Event) -> None:
         d = ev.data
         run_id = d.get("run_id") or self.current_run
+        at = datetime.fromtimestamp(ev.wall_time_s, UTC)  # when the loop emitted it
         if ev.kind == "state":
             if d.get("state") in ("FAULT", "ESTOP"):
                 self.info.last_reason = d.get("reason", "")
             elif d.get("state") == "IDLE":
                 self.info.last_reason = ""
             ev_repo.record_event(s, cell_id=self.cell_id, kind="state", message=ev.message,
-                                 severity=ev.severity, data=d, run_id=run_id)
+                                 severity=ev.severity, data=d, run_id=run_id, time=at)
         elif ev.kind == "alarm_raised":
             ev_repo.raise_alarm(s, cell_id=self.cell_id, code=d.get("code", "UNKNOWN"),
-                                message=ev.message, severity=ev.severity, run_id=run_id)
+                                message=ev.message, severity=ev.severity, run_id=run_id, at=at)
         elif ev.kind == "alarm_cleared":
             code = d.get("code")
             if code == "ALL":
                 active, _ = ev_repo.list_alarms(s, state="active", cell_id=self.cell_id,
                                                 limit=1000)
                 for a in active:
-                    ev_repo.clear_alarm(s, cell_id=self.cell_id, code=a.code)
+                    ev_repo.clear_alarm(s, cell_id=self.cell_id, code=a.code, at=at)
             elif code:
-                ev_repo.clear_alarm(s, cell_id=self.cell_id, code=code)
+                ev_repo.clear_alarm(s, cell_id=self.cell_id, code=code, at=at)
         elif ev.kind == "run":
-            self._run_event(s, ev)
+            self._run_event(s, ev, at)
         elif ev.kind == "stage":
-            self._stage_event(s, ev)
+            self._stage_event(s, ev, at)
         elif ev.kind == "command" and d.get("command") == "StartRun" and d.get("run_id"):
-            self._end_run(s, int(d["run_id"]), "stopped", d.get("reason", ""))
+            self._end_run(s, int(d["run_id"]), "stopped", d.get("reason", ""), at)
         else:
             ev_repo.record_event(s, cell_id=self.cell_id, kind=ev.kind, message=ev.message,
-                                 severity=ev.severity, data=d, run_id=run_id)
+                                 severity=ev.severity, data=d, run_id=run_id, time=at)
 
-    def _end_run(self, s: Any, run_id: int, status: str, reason: str) -> None:
+    def _end_run(self, s: Any, run_id: int, status: str, reason: str,
+                 at: datetime | None = None) -> None:
         try:
-            run_repo.set_run_status(s, run_id, status, reason=reason or None)
+            run_repo.set_run_status(s, run_id, status, reason=reason or None, at=at)
         except RepositoryError as exc:
             log.info("run %s: %s", run_id, exc)
         if self.current_run == run_id:
             self.current_run = None
 
-    def _run_event(self, s: Any, ev: Event) -> None:
+    def _run_event(self, s: Any, ev: Event, at: datetime) -> None:
         run_id = int(ev.data.get("run_id") or 0)
         status = ev.data.get("status", "")
         if not run_id or status not in RUN_STATUS:
@@ -132,24 +169,24 @@ class EventSink:
             self.current_run = run_id
             return  # the API created the run row already, with its start event
         if status in ("completed", "stopped", "faulted"):
-            self._end_run(s, run_id, status, ev.data.get("reason", ""))
+            self._end_run(s, run_id, status, ev.data.get("reason", ""), at)
         else:
             try:
-                run_repo.set_run_status(s, run_id, status)
+                run_repo.set_run_status(s, run_id, status, at=at)
             except RepositoryError as exc:
                 log.info("run %s: %s", run_id, exc)
 
-    def _stage_event(self, s: Any, ev: Event) -> None:
+    def _stage_event(self, s: Any, ev: Event, at: datetime) -> None:
         run_id = int(ev.data.get("run_id") or 0)
         position = ev.data.get("stage")
         status = ev.data.get("status")
         try:
             if status == "started":
-                run_repo.begin_stage(s, run_id, int(position))
+                run_repo.begin_stage(s, run_id, int(position), at=at)
             elif status == "completed":
-                run_repo.end_stage(s, run_id, int(position), "completed")
+                run_repo.end_stage(s, run_id, int(position), "completed", at=at)
             else:
                 ev_repo.record_event(s, cell_id=self.cell_id, kind="stage", message=ev.message,
-                                     data=ev.data, run_id=run_id)
+                                     data=ev.data, run_id=run_id, time=at)
         except RepositoryError as exc:
             log.info("run %s stage %s: %s", run_id, position, exc)

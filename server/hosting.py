@@ -12,9 +12,13 @@ that owns the DAQ.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
+import gc
 import multiprocessing as mp
 import os
 import queue
+import resource
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -119,8 +123,16 @@ def _child_main(spec: LoopSpec, shm_name: str, cmd_q: Any, evt_q: Any, stop_evt:
     ring = SampleRing(spec.ring_capacity, buf=shm.buf[:nbytes], head_buf=shm.buf[nbytes:nbytes + 8])
     loop = build_loop(spec, ring)
     watchdog = Watchdog(loop, spec.watchdog_periods * spec.config.period_s)
-    with contextlib.suppress(OSError, AttributeError):  # realtime priority when allowed
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    # This process exists for the loop's timing. The loop thread itself asks for SCHED_FIFO
+    # (LoopConfig.realtime_priority); here: a short GIL switch interval, so the pumps below
+    # give the GIL back within 0.5 ms; everything built so far moved out of the collector's
+    # reach (a full collection then walks only what the loop allocates later, not numpy's
+    # and the simulator's objects); and the pages locked in RAM, so a wake-up never waits
+    # on a page fault.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    gc.collect()
+    gc.freeze()
+    _lock_memory()
 
     def pump_commands() -> None:
         while not stop_evt.is_set():
@@ -160,6 +172,20 @@ def _child_main(spec: LoopSpec, shm_name: str, cmd_q: Any, evt_q: Any, stop_evt:
         t.join(1.0)
     del ring
     shm.close()
+
+
+def _lock_memory() -> None:
+    """mlockall(MCL_CURRENT | MCL_FUTURE) where allowed; without it the loop still runs."""
+    # MCL_FUTURE only where locking cannot run out (root, or no limit): under a finite
+    # RLIMIT_MEMLOCK a later allocation past it would fail instead of faulting a page in.
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    if os.geteuid() != 0 and soft != resource.RLIM_INFINITY:
+        return
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.mlockall(1 | 2)  # MCL_CURRENT | MCL_FUTURE
+    except (OSError, AttributeError):
+        pass
 
 
 class ProcessHost:

@@ -13,14 +13,17 @@ environment variable, or the key in the TOML file).
 from __future__ import annotations
 
 import contextvars
+import json
 import os
+import re
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
+    NoDecode,
     PydanticBaseSettingsSource,
     SettingsConfigDict,
     TomlConfigSettingsSource,
@@ -69,6 +72,8 @@ class Settings(BaseSettings):
     period_ms: int = Field(default=30, ge=1, le=1000)
     # The child process holds the loop's timing under server load (docs/loop-timing.md).
     loop_hosting: Literal["thread", "process"] = "process"
+    # SCHED_FIFO priority of the loop thread, 0 = none (best effort; docs/loop-timing.md).
+    loop_realtime_priority: int = Field(default=10, ge=0, le=99)
     watchdog_periods: int = Field(default=3, ge=1, le=1000)
     setpoint_min_n: float = Field(default=0.5, gt=0)
     setpoint_max_n: float = Field(default=10.0, gt=0)
@@ -81,6 +86,22 @@ class Settings(BaseSettings):
     viewer_enabled: bool = True
     ws_queue_max: int = Field(default=256, ge=1, le=100_000)
     ws_max_backlog_s: float = Field(default=5.0, gt=0, le=600)
+    # Proxies whose X-Forwarded-For/-Proto uvicorn believes (comma-separated IPs or "*").
+    forwarded_allow_ips: str = Field(default="127.0.0.1", min_length=1)
+
+    # security (docs/security.md)
+    session_idle_min: float = Field(default=30.0, gt=0, le=24 * 60)
+    session_max_hours: float = Field(default=12.0, gt=0, le=24 * 30)
+    # Mark the session cookie Secure even when the request looks like plain http (e.g. a TLS
+    # proxy that does not send X-Forwarded-Proto); https requests always get Secure.
+    cookie_secure: bool = False
+    # E-STOP from the local panel (loopback client) without logging in.
+    kiosk_estop: bool = False
+    # Browser origins allowed to call the API cross-origin (CORS) and to open the telemetry
+    # WebSocket; empty = same origin only. Env: comma-separated or a JSON list.
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    login_max_failures: int = Field(default=5, ge=1, le=1000)
+    login_window_s: float = Field(default=60.0, gt=0, le=86400)
 
     log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
 
@@ -88,6 +109,25 @@ class Settings(BaseSettings):
     @classmethod
     def _lower_log_level(cls, v: Any) -> Any:
         return v.lower() if isinstance(v, str) else v
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            v = v.strip()
+            if v.startswith("["):
+                return json.loads(v)
+            return [o.strip() for o in v.split(",") if o.strip()]
+        return v
+
+    @field_validator("cors_origins")
+    @classmethod
+    def _check_origins(cls, v: list[str]) -> list[str]:
+        for origin in v:
+            if not re.fullmatch(r"https?://[A-Za-z0-9.\-\[\]:]+", origin):
+                raise ValueError(f"each origin must be scheme://host[:port], no path "
+                                 f"(got {origin!r})")
+        return [o.rstrip("/") for o in v]
 
     @field_validator("channel_map_file")
     @classmethod
@@ -107,6 +147,11 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"setpoint_max_n must be <= force_max_n "
                 f"(got {self.setpoint_max_n} > {self.force_max_n})"
+            )
+        if self.session_idle_min > self.session_max_hours * 60:
+            raise ValueError(
+                f"session_idle_min must be <= session_max_hours * 60 "
+                f"(got {self.session_idle_min} > {self.session_max_hours * 60})"
             )
         if self.viewer_enabled and self.viewer_port == self.port:
             raise ValueError(f"viewer_port must differ from port (both {self.port})")

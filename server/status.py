@@ -30,6 +30,8 @@ class CellInfo:
     last_reason: str = ""
     # consumer -> samples it lost to ring overwrites (recorder, hub clients...)
     dropped: Callable[[], dict[str, int]] = field(default=lambda: {})
+    # The recorder's live storage block (server.recorder.Recorder.storage_status)
+    storage: Callable[[], dict[str, Any] | None] = field(default=lambda: None)
 
 
 def alarm_list(mask: int) -> list[dict[str, Any]]:
@@ -94,4 +96,5 @@ def build_status(info: CellInfo) -> dict[str, Any]:
         alarms.append({"code": Alarm.LOOP_DIED.name, "severity": "fault",
                        "message": ALARM_TEXT[Alarm.LOOP_DIED]})
     return {"state": state, "alarms": alarms, "reason": info.last_reason,
-            "setpoint_n": setpoint, "sample": sample, "run": run, "loop": loop_stats(info)}
+            "setpoint_n": setpoint, "sample": sample, "run": run, "loop": loop_stats(info),
+            "storage": info.storage()}

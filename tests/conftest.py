@@ -1,5 +1,12 @@
-"""Shared fixtures: a real SQLite database upgraded to head in ``tmp_path``, settings, and a
-small FastAPI app assembled from the storage routers (as ``server.app`` mounts them)."""
+"""Shared fixtures: a real database upgraded to head, settings, and a small FastAPI app
+assembled from the storage routers (as ``server.app`` mounts them).
+
+``db`` is parametrized: every test using it (directly or through ``settings``, ``app``,
+``client``) runs twice, ``[sqlite]`` on a file in ``tmp_path`` and ``[postgresql]`` on a fresh
+database of a real PostgreSQL server the session starts on loopback (``tests/pg.py``; marked
+``postgres``, so ``-m "not postgres"`` leaves them out). Tests that are about SQLite only skip
+themselves on PostgreSQL (``db.is_sqlite``).
+"""
 
 from __future__ import annotations
 
@@ -17,33 +24,60 @@ if str(_ROOT) not in sys.path:
 
 from fastapi import FastAPI  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
+from pg import URL_ENV, PgServer, pg_server, pg_url  # noqa: E402, F401  (fixtures)
 
 from server.db.session import Database  # noqa: E402
 from server.db.startup import prepare_database  # noqa: E402
 from server.settings import Settings  # noqa: E402
 
+BACKENDS = ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)]
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> str:
+    """``sqlite`` or ``postgresql`` (for tests that build their databases themselves)."""
+    return str(request.param)
+
 
 @pytest.fixture
-def db(tmp_path: Path) -> Iterator[Database]:
-    """An empty database migrated to the newest revision (no seed).
+def db(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Database]:
+    """An empty database migrated to the newest revision (no seed), on ``backend``.
 
-    A SQLite file in ``tmp_path``; with ``POLISHCELL_TEST_DATABASE_URL`` set, that database
-    instead (e.g. an empty PostgreSQL database, emptied again before each test).
+    SQLite: a file in ``tmp_path``. PostgreSQL: a database of its own, cloned from a
+    template at head (``tests/pg.py``), dropped after the test.
     """
-    url = os.environ.get("POLISHCELL_TEST_DATABASE_URL")
-    database = Database(url or f"sqlite:///{tmp_path / 'polishcell.db'}")
-    if url:
-        database.downgrade("base")
-    database.upgrade()
-    yield database
-    if url:
-        database.downgrade("base")
-    database.dispose()
+    if backend == "sqlite":
+        database = Database(f"sqlite:///{tmp_path / 'polishcell.db'}")
+        database.upgrade()
+        yield database
+        database.dispose()
+        return
+    server: PgServer = request.getfixturevalue("pg_server")
+    with server.database() as url:  # at head (checked by the schema fingerprint)
+        database = Database(url)
+        yield database
+        database.dispose()
+
+
+@pytest.fixture(autouse=True)
+def _postgres_url_for_marked_tests(request: pytest.FixtureRequest,
+                                   monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """Tests marked ``postgres`` that read ``$POLISHCELL_TEST_POSTGRES_URL`` themselves (and
+    do not use ``db``) get an empty scratch database of the session's server there."""
+    if (request.node.get_closest_marker("postgres") is None or "db" in request.fixturenames
+            or "backend" in request.fixturenames or os.environ.get(URL_ENV)):
+        yield
+        return
+    server: PgServer = request.getfixturevalue("pg_server")
+    with server.database(migrated=False) as url:
+        monkeypatch.setenv(URL_ENV, url)
+        yield
 
 
 @pytest.fixture
 def settings(tmp_path: Path, db: Database) -> Settings:
-    return Settings.load(None, data_dir=tmp_path, database_url=str(db.url), cell_id="cell-1")
+    return Settings.load(None, data_dir=tmp_path, cell_id="cell-1",
+                         database_url=db.url.render_as_string(hide_password=False))
 
 
 @pytest.fixture
@@ -61,6 +95,15 @@ def app(db: Database, settings: Settings) -> FastAPI:
 
 
 @pytest.fixture
-def client(app: FastAPI) -> Iterator[TestClient]:
-    with TestClient(app) as c:
+def client(app: FastAPI, db: Database) -> Iterator[TestClient]:
+    """A TestClient holding a real admin API token (``Authorization: Bearer``).
+
+    These storage tests do not test authorisation (tests/test_auth*.py do): the token just
+    lets them through the routers' real role checks, with no dependency override.
+    """
+    from server.db.users import create_token
+
+    with db.transaction() as s:
+        token = create_token(s, "storage-tests", "admin", "tests/conftest.py").secret
+    with TestClient(app, headers={"Authorization": f"Bearer {token}"}) as c:
         yield c

@@ -1,4 +1,11 @@
-"""A real ``polishcell serve`` in a subprocess on a free loopback port, for end-to-end tests."""
+"""A real ``polishcell serve`` in a subprocess on a free loopback port, for end-to-end tests.
+
+Before the first start the data directory gets an admin user and an admin API token, both
+made with the real CLI (``polishcell users add ... --password-stdin``, ``polishcell tokens
+create``), so tests talk to the server with real credentials: ``server.client()`` is an
+httpx client with ``Authorization: Bearer <token>``; ``server.login(user, password)`` is one
+with a session cookie and its CSRF header; ``server.ws_headers`` authenticate a WebSocket.
+"""
 
 from __future__ import annotations
 
@@ -8,11 +15,15 @@ import socket
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
+from typing import Any
 
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
+ADMIN_USER = "test-admin"
+ADMIN_PASSWORD = "test-admin-password-" + uuid.uuid4().hex[:8]
 
 
 def free_port() -> int:
@@ -21,21 +32,60 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def cli(data_dir: Path, *args: str, stdin: str | None = None,
+        env: dict[str, str] | None = None, check: bool = True) -> subprocess.CompletedProcess[str]:
+    """``polishcell <args>`` against ``data_dir``'s database."""
+    full_env = {**os.environ, "POLISHCELL_DATA_DIR": str(data_dir), "PYTHONPATH": str(ROOT),
+                **(env or {})}
+    proc = subprocess.run([sys.executable, "-m", "server.cli", *args], input=stdin,
+                          capture_output=True, text=True, env=full_env, cwd=ROOT, timeout=60)
+    if check and proc.returncode != 0:
+        raise RuntimeError(f"polishcell {' '.join(args)} failed ({proc.returncode}): "
+                           f"{proc.stderr.strip()}")
+    return proc
+
+
 class ServerProcess:
-    def __init__(self, data_dir: Path, port: int | None = None, **env: str) -> None:
+    def __init__(self, data_dir: Path, port: int | None = None, bootstrap: bool = True,
+                 **env: str) -> None:
         self.data_dir = data_dir
         self.port = port or free_port()
         self.env = {**os.environ, "POLISHCELL_DATA_DIR": str(data_dir),
                     "POLISHCELL_VIEWER_ENABLED": "false", "PYTHONPATH": str(ROOT), **env}
         self.proc: subprocess.Popen[bytes] | None = None
         self.log = data_dir / f"server-{self.port}.log"
+        self.bootstrap = bootstrap
+        self.admin_user = ADMIN_USER
+        self.admin_password = ADMIN_PASSWORD
+        self.token: str | None = None
 
     @property
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self, timeout: float = 30.0) -> ServerProcess:
+    @property
+    def ws_url(self) -> str:
+        return self.url.replace("http", "ws", 1)
+
+    def cli(self, *args: str, stdin: str | None = None,
+            check: bool = True) -> subprocess.CompletedProcess[str]:
+        env = {k: v for k, v in self.env.items() if k.startswith("POLISHCELL_")}
+        return cli(self.data_dir, *args, stdin=stdin, env=env, check=check)
+
+    def create_credentials(self) -> str:
+        """The admin user (once per data directory) and a new admin token (per start)."""
+        added = self.cli("users", "add", self.admin_user, "--role", "admin",
+                         "--password-stdin", stdin=self.admin_password + "\n", check=False)
+        if added.returncode != 0 and "already exists" not in added.stderr:
+            raise RuntimeError(f"creating the test admin failed: {added.stderr.strip()}")
+        name = f"test-{self.port}-{uuid.uuid4().hex[:6]}"
+        self.token = self.cli("tokens", "create", name, "--role", "admin").stdout.strip()
+        return self.token
+
+    def start(self, timeout: float = 90.0) -> ServerProcess:
         self.data_dir.mkdir(parents=True, exist_ok=True)
+        if self.bootstrap and self.token is None:
+            self.create_credentials()
         log = self.log.open("ab")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
@@ -51,6 +101,45 @@ class ServerProcess:
                 pass
             time.sleep(0.2)
         raise RuntimeError(f"server did not become healthy: {self.log.read_text()[-2000:]}")
+
+    # -- authenticated clients --------------------------------------------------------------
+
+    @property
+    def auth_headers(self) -> dict[str, str]:
+        assert self.token is not None, "no token: start() with bootstrap=True first"
+        return {"Authorization": f"Bearer {self.token}"}
+
+    ws_headers = auth_headers  # websockets.connect(url, additional_headers=server.ws_headers)
+
+    def client(self, token: str | None = None, **kw: Any) -> httpx.Client:
+        """httpx client with a bearer token (default: the admin token)."""
+        headers = {"Authorization": f"Bearer {token}"} if token else self.auth_headers
+        return httpx.Client(base_url=self.url, headers=headers, timeout=kw.pop("timeout", 10),
+                            **kw)
+
+    def login(self, username: str | None = None, password: str | None = None) -> httpx.Client:
+        """httpx client logged in with a session cookie, sending its X-CSRF-Token."""
+        c = httpx.Client(base_url=self.url, timeout=10)
+        r = c.post("/api/v1/auth/login", json={"username": username or self.admin_user,
+                                               "password": password or self.admin_password})
+        r.raise_for_status()
+        c.headers["X-CSRF-Token"] = r.json()["csrf_token"]
+        return c
+
+    def add_user(self, username: str, role: str, password: str) -> None:
+        with self.client() as c:
+            r = c.post("/api/v1/users", json={"username": username, "role": role,
+                                               "password": password})
+            assert r.status_code in (201, 409), r.text
+
+    def token_for(self, role: str, name: str | None = None) -> str:
+        with self.client() as c:
+            r = c.post("/api/v1/tokens", json={"name": name or f"{role}-{uuid.uuid4().hex[:6]}",
+                                                "role": role})
+            r.raise_for_status()
+            return str(r.json()["token"])
+
+    # -- lifecycle ----------------------------------------------------------------------------
 
     def kill(self) -> None:
         if self.proc and self.proc.poll() is None:

@@ -326,14 +326,14 @@ def test_alarms_filters_and_ack(client: TestClient, db: Database, world: World) 
     res = client.post(f"{API}/alarms/{target}/ack", json={"note": "checked the pad"})
     assert res.status_code == 200, res.text
     acked = res.json()
-    assert acked["acked"] and acked["acked_by"] == "operator"
+    assert acked["acked"] and acked["acked_by"] == "token:storage-tests"  # who acked
     assert acked["ack_note"] == "checked the pad" and acked["acked_at"] is not None
     assert client.get(f"{API}/alarms", params={"state": "unacked"}).json()["total"] == 5
 
     with db.engine.connect() as conn:
         n_events = conn.execute(text("SELECT count(*) FROM events")).scalar()
     again = client.post(f"{API}/alarms/{target}/ack", json={})
-    assert again.status_code == 409 and "already acknowledged by operator" in again.text
+    assert again.status_code == 409 and "already acknowledged by token:storage-tests" in again.text
     missing = client.post(f"{API}/alarms/9999/ack")
     assert missing.status_code == 404 and missing.json() == {"detail": "alarm 9999 not found"}
     other = active["items"][1]["id"]

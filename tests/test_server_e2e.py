@@ -1,7 +1,10 @@
 """End to end against a real server process on the simulated cell: a short recipe run from
 start to completed with its samples and statistics, the telemetry WebSocket with a real
 client, invalid requests, and a crash (SIGKILL) mid-run that keeps the samples and marks the
-run aborted on the next start."""
+run aborted on the next start.
+
+The server is given an admin and an admin API token by tests/server_proc.py (real CLI);
+these tests use that token (``server.client()``, ``server.ws_headers``)."""
 
 from __future__ import annotations
 
@@ -45,7 +48,7 @@ def _wait_run(c: httpx.Client, run_id: int, statuses: set[str], timeout: float) 
 
 
 def test_short_run_completes_with_samples_and_correct_statistics(server: ServerProcess):
-    c = httpx.Client(base_url=server.url, timeout=10)
+    c = server.client()
     rid = c.post("/api/v1/recipes", json=SHORT_RECIPE).json()["id"]
     r = c.post("/api/v1/runs", json={"recipe_id": rid, "part_serial": "SN-001"})
     assert r.status_code == 201, r.text
@@ -86,7 +89,7 @@ def test_short_run_completes_with_samples_and_correct_statistics(server: ServerP
 
 
 def test_invalid_requests_get_clear_errors_and_change_nothing(server: ServerProcess):
-    c = httpx.Client(base_url=server.url, timeout=10)
+    c = server.client()
     before = c.get("/api/v1/status").json()
     r = c.put("/api/v1/setpoint", json={"force_n": 50})
     assert r.status_code == 422 and "setpoint_max_n" in r.text and "force_n" in r.text
@@ -108,7 +111,7 @@ def test_invalid_requests_get_clear_errors_and_change_nothing(server: ServerProc
 
 
 def test_setpoint_and_estop_reach_the_loop(server: ServerProcess):
-    c = httpx.Client(base_url=server.url, timeout=10)
+    c = server.client()
     assert c.put("/api/v1/setpoint", json={"force_n": 3.5}).status_code == 202
     time.sleep(0.3)
     assert c.get("/api/v1/status").json()["setpoint_n"] == pytest.approx(3.5)
@@ -125,8 +128,9 @@ def test_setpoint_and_estop_reach_the_loop(server: ServerProcess):
     assert c.get("/api/v1/status").json()["state"] == "IDLE"
 
 
-async def _telemetry(url: str, seconds: float) -> tuple[dict, list[dict]]:
-    async with websockets.connect(url) as ws:
+async def _telemetry(url: str, seconds: float, headers: dict[str, str]
+                     ) -> tuple[dict, list[dict]]:
+    async with websockets.connect(url, additional_headers=headers) as ws:
         hello = orjson.loads(await ws.recv())
         msgs: list[dict] = []
         end = time.monotonic() + seconds
@@ -137,7 +141,7 @@ async def _telemetry(url: str, seconds: float) -> tuple[dict, list[dict]]:
 
 def test_websocket_hello_then_samples_at_loop_rate(server: ServerProcess):
     ws_url = server.url.replace("http", "ws") + "/api/v1/ws/telemetry"
-    hello, msgs = asyncio.run(_telemetry(ws_url, 2.0))
+    hello, msgs = asyncio.run(_telemetry(ws_url, 2.0, server.ws_headers))
     assert hello["type"] == "hello" and hello["schema"] == 1
     assert "force_n" in hello["fields"] and hello["status"]["state"]
     samples = [m for m in msgs if m["type"] == "samples"]
@@ -146,12 +150,13 @@ def test_websocket_hello_then_samples_at_loop_rate(server: ServerProcess):
     seq = [r[hello["fields"].index("seq")] for r in rows]
     assert seq == sorted(seq) and len(rows) >= 50
     # Subsampled client.
-    hello, msgs = asyncio.run(_telemetry(ws_url + "?hz=5", 2.0))
+    hello, msgs = asyncio.run(_telemetry(ws_url + "?hz=5", 2.0, server.ws_headers))
     n = sum(1 for m in msgs if m["type"] == "samples")
     assert 5 <= n <= 14
     # Bad subsample rate: closed with a policy error.
     async def bad() -> int:
-        async with websockets.connect(ws_url + "?hz=0") as ws:
+        async with websockets.connect(ws_url + "?hz=0",
+                                      additional_headers=server.ws_headers) as ws:
             try:
                 await ws.recv()
             except websockets.ConnectionClosed as exc:
@@ -162,7 +167,7 @@ def test_websocket_hello_then_samples_at_loop_rate(server: ServerProcess):
 
 def test_crash_mid_run_keeps_samples_and_marks_run_aborted(tmp_path: Path):
     srv = ServerProcess(tmp_path / "data").start()
-    c = httpx.Client(base_url=srv.url, timeout=10)
+    c = srv.client()
     run_id = c.post("/api/v1/runs", json={"recipe_id": 1, "part_serial": "SN-CRASH"}).json()["id"]
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -180,7 +185,7 @@ def test_crash_mid_run_keeps_samples_and_marks_run_aborted(tmp_path: Path):
     assert last > kill_wall - 1.5  # at most about a second lost
     srv2 = ServerProcess(tmp_path / "data", port=srv.port).start()
     try:
-        c2 = httpx.Client(base_url=srv2.url, timeout=10)
+        c2 = srv2.client()
         run = c2.get(f"/api/v1/runs/{run_id}").json()
         assert run["status"] == "aborted"
         assert "crash" in (run.get("reason") or "")

@@ -34,6 +34,7 @@ from server.settings import Settings, SettingsError, load_settings
 
 TABLES = {"recipes", "recipe_versions", "recipe_stages", "runs", "run_stages", "samples",
           "sample_chunks", "events", "alarms"}
+AUTH_TABLES = {"users", "api_tokens", "auth_sessions", "audit"}  # migration 0002
 
 
 def make_rows(n: int, run_id: int, seq0: int = 0, t0: float | None = None,
@@ -134,10 +135,16 @@ def test_upgrade_from_empty_downgrade_one_step_and_back(tmp_path: Path) -> None:
     with db.engine.connect() as conn:  # migrations and models agree exactly
         assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
 
-    db.downgrade("-1")
+    db.downgrade("-1")  # 0003 (sample values nullable) undone
+    assert db.current() == "0002"
+    assert all(not c["nullable"] for c in inspect(db.engine).get_columns("samples"))
+    db.downgrade("-1")  # 0002 (users, tokens, sessions, audit) undone, 0001 kept
+    assert db.current() == "0001"
+    assert not AUTH_TABLES & set(inspect(db.engine).get_table_names())
+    db.downgrade("base")
     assert db.current() is None
     inspector = inspect(db.engine)
-    assert not TABLES & set(inspector.get_table_names())
+    assert not (TABLES | AUTH_TABLES) & set(inspector.get_table_names())
 
     db.upgrade()
     assert db.current() == db.head()
@@ -419,6 +426,41 @@ def test_downsample_run_window_and_fast_path_match_rows(db: Database) -> None:
         np.testing.assert_array_equal(again["force_n"], rows["force_n"])
 
 
+def test_samples_holding_nan_are_stored_and_read_back_as_missing(db: Database) -> None:
+    """A faulted sensor's detecting cycle carries NaN; that sample is the evidence of the
+    fault and must be stored (SQLite keeps it as NULL, PostgreSQL as NaN) and read back as
+    missing by the plot, the statistics and the CSV alike."""
+    run_id = new_run(db)
+    rows = make_rows(3000, run_id=run_id, seed=5)
+    rows["state"] = runs_repo.regulating_state()
+    rows["in_contact"] = 1
+    rows["stage"] = 1
+    bad = [700, 701, 2500]
+    for name in ("fx_n", "fy_n", "fz_raw_n", "force_n", "error_n", "roll_rad", "u_n"):
+        rows[name][bad] = np.nan
+    rows["force_n"][1200] = 60.0  # a real spike the downsampler must keep beside the NaNs
+    with db.engine.begin() as conn:
+        for i in range(0, len(rows), 17):
+            insert_samples(conn, rows[i:i + 17])
+    with db.engine.connect() as conn:
+        assert count_samples(conn, run_id) == 3000
+        slow = fetch_row_columns(conn, run_id, ["force_n", "error_n"])
+        assert np.isnan(slow["force_n"][bad]).all()
+        np.testing.assert_array_equal(np.delete(slow["force_n"], bad),
+                                      np.delete(rows["force_n"], bad))
+        plot = downsample_run(conn, run_id, max_points=200)
+        assert plot.downsampled and plot.points <= 200
+        assert np.nanmax(plot.columns["force_n"]) == 60.0
+        assert np.nanmin(plot.columns["error_n"]) == np.nanmin(rows["error_n"])
+        assert np.isnan(plot.columns["force_n"]).any()  # the gap is shown
+    with db.transaction() as s:
+        st = runs_repo.run_stats(s, run_id).stages[1]
+    good = np.delete(rows["error_n"], bad)
+    assert st.samples_count == 3000 and st.steady_samples_count == 3000 - len(bad)
+    assert st.mean_error_n == pytest.approx(float(good.mean()))
+    assert st.max_abs_error_n == pytest.approx(float(np.abs(good).max()))
+
+
 # -- PostgreSQL -----------------------------------------------------------------------------
 
 
@@ -462,7 +504,7 @@ def test_postgresql_migrations_recorder_stats_and_downsampling() -> None:
             assert fetch_chunk_columns(conn, run_id, ["force_n"]) is not None
         with db.transaction() as s:
             assert runs_repo.mark_interrupted_runs_aborted(s) == [run_id]
-        db.downgrade("-1")
+        db.downgrade("base")
         assert db.current() is None
     finally:
         db.downgrade("base")

@@ -274,24 +274,46 @@ def test_stop_ends_thread_and_frees_port() -> None:
 
 
 def test_app_serves_the_viewer_address(tmp_path: Any) -> None:
-    """The server's lifespan starts the viewer; GET /api/v1/viewer reports its real port."""
+    """The server's lifespan starts the viewer; GET /api/v1/viewer points at the proxied
+    view (/viewer/), which serves viser's page and relays its WebSocket behind the login."""
     from fastapi.testclient import TestClient
 
     from server.app import create_app
+    from server.db.session import Database
+    from server.db.users import create_token
 
     with socket.socket() as blocker:
         blocker.bind(("127.0.0.1", 0))
         blocker.listen()
         taken = int(blocker.getsockname()[1])
-        settings = Settings.load(None, data_dir=tmp_path, viewer_port=taken,
-                                 database_url=f"sqlite:///{tmp_path / 'polishcell.db'}")
-        with TestClient(create_app(settings)) as client:
+        url = f"sqlite:///{tmp_path / 'polishcell.db'}"
+        settings = Settings.load(None, data_dir=tmp_path, viewer_port=taken, database_url=url)
+        db = Database(url)
+        db.upgrade()
+        with db.transaction() as s:
+            token = create_token(s, "viz-test", "viewer", "tests").secret
+        db.dispose()
+        with TestClient(create_app(settings)) as anonymous:
+            assert anonymous.get("/api/v1/viewer").status_code == 401
+            assert anonymous.get("/viewer/").status_code == 401
+            client = anonymous
+            client.headers["Authorization"] = f"Bearer {token}"
             body = client.get("/api/v1/viewer").json()
             viewer = client.app.state.viz  # type: ignore[attr-defined]
-            assert body == {"url": viewer.url, "port": viewer.port}
-            assert body["port"] != taken
-            assert body["url"] == f"http://127.0.0.1:{body['port']}"
+            assert body == {"url": "/viewer/", "port": viewer.port}
+            assert body["port"] != taken  # the port viser really listens on
+            assert viewer.url == f"http://127.0.0.1:{body['port']}"  # loopback only
+            page = client.get("/viewer/")
+            assert page.status_code == 200 and b"<html" in page.content.lower()
+            assert "unsafe-inline" in page.headers["content-security-policy"]
             # It follows the real loop: samples arrive and the tool pose is drawn.
             wait_until(lambda: viewer.snapshot().updates >= 2)
             assert viewer.tool_frame.visible
+            # viser's WebSocket through the proxy: the scene is replayed to the new client.
+            with client.websocket_connect(
+                    "/viewer", subprotocols=[f"viser-v{viser.__version__}"]) as ws:
+                assert ws.accepted_subprotocol == f"viser-v{viser.__version__}"
+                received = 0
+                while received < 10_000:
+                    received += len(ws.receive_bytes())
         assert not viewer.running

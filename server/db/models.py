@@ -34,6 +34,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from server.auth.roles import ROLE_NAMES
 from server.db.types import UTCDateTime, utcnow
 
 NAMING_CONVENTION = {
@@ -199,7 +200,14 @@ SAMPLE_FLAG_COLUMNS: tuple[str, ...] = ("saturated", "in_contact")
 
 
 class Sample(Base):
-    """One loop cycle of a run. Written by the recorder with Core inserts, never via the ORM."""
+    """One loop cycle of a run. Written by the recorder with Core inserts, never via the ORM.
+
+    Every measured or computed value may be NULL: a sensor fault's own detecting cycle
+    carries NaN (a dead channel, or every input after a failed DAQ read), SQLite stores NaN
+    as NULL, and that sample is the evidence of the fault, so it must be kept. Readers turn
+    NULL back into NaN (``fetch_row_columns``); PostgreSQL keeps NaN as NaN. Only the key
+    and the two clocks are never missing.
+"""
 
     __tablename__ = "samples"
 
@@ -207,35 +215,35 @@ class Sample(Base):
     seq: Mapped[int] = mapped_column(BigInteger)
     wall_time_s: Mapped[float]
     t_s: Mapped[float]
-    setpoint_n: Mapped[float]
-    target_n: Mapped[float]
-    fx_n: Mapped[float]
-    fy_n: Mapped[float]
-    fz_raw_n: Mapped[float]
-    force_n: Mapped[float]
-    error_n: Mapped[float]
-    u1_n: Mapped[float]
-    u2_n: Mapped[float]
-    u_n: Mapped[float]
-    p_rodless_cmd_mpa: Mapped[float]
-    p_rod_cmd_mpa: Mapped[float]
-    v_rodless: Mapped[float]
-    v_rod: Mapped[float]
-    roll_rad: Mapped[float]
-    pitch_rad: Mapped[float]
-    yaw_rad: Mapped[float]
-    path_x_mm: Mapped[float]
-    path_y_mm: Mapped[float]
-    path_z_mm: Mapped[float]
-    progress: Mapped[float]
+    setpoint_n: Mapped[float | None]
+    target_n: Mapped[float | None]
+    fx_n: Mapped[float | None]
+    fy_n: Mapped[float | None]
+    fz_raw_n: Mapped[float | None]
+    force_n: Mapped[float | None]
+    error_n: Mapped[float | None]
+    u1_n: Mapped[float | None]
+    u2_n: Mapped[float | None]
+    u_n: Mapped[float | None]
+    p_rodless_cmd_mpa: Mapped[float | None]
+    p_rod_cmd_mpa: Mapped[float | None]
+    v_rodless: Mapped[float | None]
+    v_rod: Mapped[float | None]
+    roll_rad: Mapped[float | None]
+    pitch_rad: Mapped[float | None]
+    yaw_rad: Mapped[float | None]
+    path_x_mm: Mapped[float | None]
+    path_y_mm: Mapped[float | None]
+    path_z_mm: Mapped[float | None]
+    progress: Mapped[float | None]
     state: Mapped[int] = mapped_column(Integer)
     alarms: Mapped[int] = mapped_column(BigInteger)
     stage: Mapped[int] = mapped_column(Integer)
     cycle: Mapped[int] = mapped_column(Integer)
     saturated: Mapped[int] = mapped_column(SmallInteger)
     in_contact: Mapped[int] = mapped_column(SmallInteger)
-    lateness_s: Mapped[float]
-    compute_s: Mapped[float]
+    lateness_s: Mapped[float | None]
+    compute_s: Mapped[float | None]
 
     __table_args__ = (
         PrimaryKeyConstraint("run_id", "seq"),
@@ -321,4 +329,102 @@ class AlarmRecord(Base):
         Index("ix_alarms_raised_at", "raised_at"),
         Index("ix_alarms_run_id", "run_id"),
         Index("ix_alarms_cell_id_code", "cell_id", "code"),
+    )
+
+
+# -- who may do what (server.auth, docs/security.md) ---------------------------------------
+
+AUDIT_OUTCOMES = ("ok", "denied", "rejected", "rate_limited", "error")
+
+
+class User(Base):
+    """A person who logs in to the HMI. Never deleted (the audit trail names them): disabled."""
+
+    __tablename__ = "users"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    username: Mapped[str] = mapped_column(String(64), unique=True)
+    role: Mapped[str] = mapped_column(String(16))
+    password_hash: Mapped[str] = mapped_column(String(255))  # argon2id, never the password
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    password_changed_at: Mapped[datetime] = mapped_column(default=utcnow)
+    disabled_at: Mapped[datetime | None] = mapped_column(default=None)
+    last_login_at: Mapped[datetime | None] = mapped_column(default=None)
+
+    __table_args__ = (CheckConstraint(_in("role", ROLE_NAMES), name="role"),)
+
+
+class ApiToken(Base):
+    """A bearer token for the MES and scripts; only its SHA-256 is stored."""
+
+    __tablename__ = "api_tokens"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(64))
+    role: Mapped[str] = mapped_column(String(16))
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    hint: Mapped[str] = mapped_column(String(16))  # "pc_" + 4 characters, to tell them apart
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    created_by: Mapped[str] = mapped_column(String(100))
+    expires_at: Mapped[datetime | None] = mapped_column(default=None)
+    revoked_at: Mapped[datetime | None] = mapped_column(default=None)
+    last_used_at: Mapped[datetime | None] = mapped_column(default=None)
+
+    __table_args__ = (
+        CheckConstraint(_in("role", ROLE_NAMES), name="role"),
+        # A name is unique among tokens not revoked, so "mes" can be re-issued after revoking.
+        Index("uq_api_tokens_name_active", "name", unique=True,
+              sqlite_where=text("revoked_at IS NULL"),
+              postgresql_where=text("revoked_at IS NULL")),
+    )
+
+
+class AuthSession(Base):
+    """A logged-in browser. The cookie holds a random id; this row holds its SHA-256."""
+
+    __tablename__ = "auth_sessions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    last_seen_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime]  # absolute end, whatever the activity
+    client_addr: Mapped[str | None] = mapped_column(String(64), default=None)
+
+    user: Mapped[User] = relationship(lazy="joined")
+
+    __table_args__ = (
+        Index("ix_auth_sessions_user_id", "user_id"),
+        Index("ix_auth_sessions_expires_at", "expires_at"),
+    )
+
+
+class AuditEntry(Base):
+    """One state-changing request or login: who, when, from where, what, and the outcome.
+
+    Append-only: the migration adds triggers that refuse UPDATE and DELETE on both backends.
+    """
+
+    __tablename__ = "audit"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    time: Mapped[datetime] = mapped_column(default=utcnow)
+    cell_id: Mapped[str] = mapped_column(String(64))
+    actor: Mapped[str | None] = mapped_column(String(100), default=None)  # user, token:<name>
+    actor_role: Mapped[str | None] = mapped_column(String(16), default=None)
+    auth: Mapped[str] = mapped_column(String(16))  # session|token|kiosk|cli|none
+    client_addr: Mapped[str | None] = mapped_column(String(64), default=None)
+    method: Mapped[str] = mapped_column(String(10))
+    path: Mapped[str] = mapped_column(String(500))
+    action: Mapped[str] = mapped_column(String(64))
+    outcome: Mapped[str] = mapped_column(String(16))
+    status_code: Mapped[int | None] = mapped_column(Integer, default=None)
+    detail: Mapped[dict[str, Any] | None] = mapped_column(default=None)  # old/new values
+
+    __table_args__ = (
+        CheckConstraint(_in("outcome", AUDIT_OUTCOMES), name="outcome"),
+        Index("ix_audit_time", "time"),
+        Index("ix_audit_actor_time", "actor", "time"),
+        Index("ix_audit_action_time", "action", "time"),
     )

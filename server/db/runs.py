@@ -264,7 +264,10 @@ def run_stats(session: Session, run_id: int, regulating: int | None = None) -> R
     reg = regulating_state() if regulating is None else regulating
     tolerances = {s.position: s.force_tolerance_n for s in run.version_row.stages}
     s = Sample.__table__.c
-    steady = and_(s.in_contact == 1, s.state == reg)
+    # A value is finite when it lies between two huge bounds: NULL (SQLite's NaN) and
+    # PostgreSQL's NaN (greater than every number) both fail, so a faulted sensor's
+    # sample never counts as steady.
+    steady = and_(s.in_contact == 1, s.state == reg, s.error_n.between(-1e300, 1e300))
     steady_err = case((steady, s.error_n), else_=None)
     tol = case(tolerances, value=s.stage, else_=literal(-1.0)) if tolerances else literal(-1.0)
     within = case((and_(steady, func.abs(s.error_n) <= tol), 1), else_=0)

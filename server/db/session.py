@@ -15,22 +15,80 @@ The engine is shared across threads (recorder thread, request threadpool), hence
 
 Migrations run programmatically: ``upgrade()`` builds an ``alembic.config.Config`` with
 ``script_location`` pointing at ``migrations/`` and hands Alembic an open connection, so no
-``alembic.ini`` is needed.
+``alembic.ini`` is needed. On PostgreSQL, where many cells share one plant database, the
+migration transaction first takes an advisory lock, so cells starting together migrate one
+after the other instead of racing on ``CREATE TABLE``.
+
+Storage faults (docs/reliability.md): a connection that hit an error which only a new
+connection can get over (SQLite opened read-only while its file system was read-only, a
+disk I/O error; a PostgreSQL session that is read-only because the database was switched to
+read-only) is treated as a disconnect, so the pool replaces it: without that, after the
+fault is fixed the recorder and the API would keep failing on the pooled connections that
+were opened during it. On SQLite that is not quite enough: a closed connection whose
+statement is still referenced (SQLAlchemy's exceptions form reference cycles that hold the
+cursor) stays open as a "zombie" until the garbage collector frees it, keeping its file
+descriptors, and SQLite shares its per-file state (the WAL index, ``-shm``) among all
+connections of a process; one opened read-only makes every new connection read-only. Without
+care, recovery from a read-only file system waited for Python's next full collection (never
+within 60 s in the test). So code that catches a database error calls
+``release_traceback(err)``, which clears the frames of the error's traceback and frees the
+cursor at once (the recorder and the event sink do); as a backstop for errors caught
+elsewhere, the first new SQLite connection after such an error runs ``gc.collect()``, at most
+every 30 s (a full collection holds the GIL for 0.1-1 s).
+
+PostgreSQL connections get a connect timeout, TCP keepalives and a TCP user timeout, so a
+vanished server is noticed in seconds, not after the kernel's retransmission timeout
+(~15 min).
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
+import threading
+import time
+import traceback
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event, text
-from sqlalchemy.engine import make_url
+from sqlalchemy.engine import ExceptionContext, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
 DEFAULT_BUSY_TIMEOUT_MS = 5000
+# pg_advisory_xact_lock key held while migrating (any constant; "polishcell" in ASCII, cut).
+MIGRATION_LOCK_KEY = 0x706F6C6973686365
+# libpq options for every PostgreSQL connection unless the URL or connect_args say otherwise.
+PG_CONNECT_ARGS: dict[str, Any] = {"connect_timeout": 10, "keepalives": 1,
+                                   "keepalives_idle": 10, "keepalives_interval": 5,
+                                   "keepalives_count": 3, "tcp_user_timeout": 30_000}
+# SQLite primary result codes after which a connection must be reopened: READONLY (the file
+# was opened read-only, e.g. while its file system was), IOERR, CANTOPEN.
+_SQLITE_REOPEN_CODES = {8, 10, 14}
+_PG_REOPEN_SQLSTATES = {"25006"}  # read_only_sql_transaction
+ZOMBIE_GC_INTERVAL_S = 30.0
+
+
+def needs_new_connection(exc: BaseException | None) -> bool:
+    """True for a driver error that a fresh connection may not have (see module docstring)."""
+    if exc is None:
+        return False
+    code = getattr(exc, "sqlite_errorcode", None)
+    if isinstance(code, int):
+        return code & 0xFF in _SQLITE_REOPEN_CODES
+    return getattr(exc, "sqlstate", None) in _PG_REOPEN_SQLSTATES
+
+
+def release_traceback(exc: BaseException | None) -> None:
+    """Drop what a caught database error keeps alive (cursor, connection) through its
+    traceback frames, now rather than at the next full garbage collection."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        traceback.clear_frames(exc.__traceback__)  # skips frames still executing
+        exc = exc.__cause__ or exc.__context__
 
 
 class Database:
@@ -40,6 +98,9 @@ class Database:
                  busy_timeout_ms: int = DEFAULT_BUSY_TIMEOUT_MS, **engine_kwargs: Any) -> None:
         self.url = make_url(url)
         self.busy_timeout_ms = busy_timeout_ms
+        self._reopen_pending = False  # a connection failed in a way only reopening fixes
+        self._last_gc = 0.0
+        self._gc_lock = threading.Lock()
         kwargs: dict[str, Any] = {"echo": echo, "future": True, **engine_kwargs}
         if self.is_sqlite:
             self._make_sqlite_dir()
@@ -50,9 +111,16 @@ class Database:
             kwargs["connect_args"] = connect_args
         else:
             kwargs.setdefault("pool_pre_ping", True)
+            if self.dialect_name == "postgresql":
+                connect_args = dict(kwargs.pop("connect_args", {}))
+                for key, value in PG_CONNECT_ARGS.items():
+                    if key not in self.url.query:
+                        connect_args.setdefault(key, value)
+                kwargs["connect_args"] = connect_args
         self.engine: Engine = create_engine(self.url, **kwargs)
         if self.is_sqlite:
             event.listen(self.engine, "connect", self._on_sqlite_connect)
+        event.listen(self.engine, "handle_error", self._on_error)
         self.sessionmaker: sessionmaker[Session] = sessionmaker(
             self.engine, expire_on_commit=False
         )
@@ -85,6 +153,8 @@ class Database:
             path.expanduser().parent.mkdir(parents=True, exist_ok=True)
 
     def _on_sqlite_connect(self, dbapi_conn: Any, _record: Any) -> None:
+        if self._reopen_pending:
+            self._collect_zombies()
         cur = dbapi_conn.cursor()
         try:
             cur.execute("PRAGMA journal_mode=WAL")
@@ -93,6 +163,21 @@ class Database:
             cur.execute(f"PRAGMA busy_timeout={int(self.busy_timeout_ms)}")
         finally:
             cur.close()
+
+    def _on_error(self, ctx: ExceptionContext) -> None:
+        if not ctx.is_disconnect and needs_new_connection(ctx.original_exception):
+            ctx.is_disconnect = True  # the pool drops this connection (and older ones)
+            self._reopen_pending = True
+
+    def _collect_zombies(self) -> None:
+        """Free closed-but-referenced SQLite connections (see the module docstring)."""
+        with self._gc_lock:
+            now = time.monotonic()
+            if now - self._last_gc < ZOMBIE_GC_INTERVAL_S:
+                return
+            self._last_gc = now
+            self._reopen_pending = False
+        gc.collect()
 
     def session(self) -> Session:
         """A new ORM session (use as a context manager; commit explicitly)."""
@@ -122,6 +207,10 @@ class Database:
     def _run(self, fn: Any, *args: Any) -> None:
         cfg = self.alembic_config()
         with self.engine.begin() as conn:
+            if self.dialect_name == "postgresql":
+                # Held to the end of this transaction: one migrating cell at a time.
+                conn.execute(text("SELECT pg_advisory_xact_lock(:k)"),
+                             {"k": MIGRATION_LOCK_KEY})
             cfg.attributes["connection"] = conn
             fn(cfg, *args)
 

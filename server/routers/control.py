@@ -3,6 +3,9 @@
 Every change goes to the loop through the host's single ``submit`` entry point and takes
 effect at the next cycle boundary. Requests that the cell's state forbids get 409 with the
 reason; values outside their limits get 422 naming the field and the limit.
+
+Who may: reading is for every role; setpoint and enable/retract/reset for operators;
+controller gains for engineers; E-STOP for anyone authenticated (server.auth.deps).
 """
 
 from __future__ import annotations
@@ -11,11 +14,13 @@ import math
 from dataclasses import asdict, replace
 from typing import Any, Literal
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, Depends, HTTPException, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from control import commands as C
 from control.fuzzy_pid import PRESETS
+from server.audit import audit
+from server.auth.deps import Engineer, Operator, Viewer, estop_allowed
 from server.status import build_status
 
 router = APIRouter(tags=["control"])
@@ -61,46 +66,57 @@ def _state(request: Request) -> str:
     return build_status(request.app.state.cell)["state"]
 
 
-@router.get("/status")
+@router.get("/status", dependencies=[Viewer])
 def get_status(request: Request) -> dict[str, Any]:
     """Cell state, active alarms, setpoint, latest sample, active run, loop statistics."""
     return build_status(request.app.state.cell)
 
 
-@router.put("/setpoint", response_model=CommandOut, status_code=202)
+@router.put("/setpoint", response_model=CommandOut, status_code=202, dependencies=[Operator])
 def put_setpoint(body: SetpointIn, request: Request) -> CommandOut:
     s = request.app.state.settings
+    old = build_status(request.app.state.cell).get("setpoint_n")
+    audit(request, "setpoint", {"old": old, "new": body.force_n})
     if not s.setpoint_min_n <= body.force_n <= s.setpoint_max_n:
         raise HTTPException(422, detail=[{
             "loc": ["body", "force_n"], "type": "value_error",
             "msg": (f"force_n must be within {s.setpoint_min_n} and {s.setpoint_max_n} N "
                     f"(setpoint_min_n/setpoint_max_n), got {body.force_n}")}])
     _host(request).submit(C.SetSetpoint(body.force_n))
-    request.app.state.audit("setpoint", {"force_n": body.force_n})
     return CommandOut(accepted=True, command="setpoint", state=_state(request),
                       detail=f"setpoint {body.force_n} N at the next cycle")
 
 
-Action = Literal["enable", "retract", "estop", "reset"]
+Action = Literal["enable", "retract", "reset"]
 
 
-@router.post("/control/{action}", response_model=CommandOut, status_code=202)
+@router.post("/control/estop", response_model=CommandOut, status_code=202,
+             dependencies=[Depends(estop_allowed)])
+def post_estop(request: Request) -> CommandOut:
+    """E-STOP: accepted from every authenticated caller whatever the role (no CSRF token
+    needed), and from the local panel without login when ``kiosk_estop`` is set."""
+    state = _state(request)
+    audit(request, "control.estop", {"state_before": state})
+    _host(request).submit(C.EStop("emergency stop from the API"))
+    return CommandOut(accepted=True, command="estop", state=state)
+
+
+@router.post("/control/{action}", response_model=CommandOut, status_code=202,
+             dependencies=[Operator])
 def post_control(action: Action, request: Request) -> CommandOut:
     state = _state(request)
+    audit(request, f"control.{action}", {"state_before": state})
     if action == "enable":
         if state != "IDLE":
             raise HTTPException(409, detail=f"enable needs the cell IDLE; it is {state}")
         cmd: Any = C.Enable()
     elif action == "retract":
         cmd = C.Retract()
-    elif action == "estop":
-        cmd = C.EStop("emergency stop from the API")
     else:
         if state not in ("FAULT", "ESTOP"):
             raise HTTPException(409, detail=f"reset clears FAULT or ESTOP; the cell is {state}")
         cmd = C.Reset()
     _host(request).submit(cmd)
-    request.app.state.audit(f"control.{action}", {})
     return CommandOut(accepted=True, command=action, state=state)
 
 
@@ -109,15 +125,16 @@ def _gains_dict(g: Any) -> dict[str, Any]:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
-@router.get("/controller")
+@router.get("/controller", dependencies=[Viewer])
 def get_controller(request: Request) -> dict[str, Any]:
     ctl = request.app.state.controller
     return {"preset": ctl["preset"], "gains": _gains_dict(ctl["gains"]),
             "presets": {k: _gains_dict(v) for k, v in PRESETS.items()}}
 
 
-@router.put("/controller")
+@router.put("/controller", dependencies=[Engineer])
 def put_controller(body: ControllerIn, request: Request) -> dict[str, Any]:
+    audit(request, "controller", {"requested": body.model_dump()})
     if (body.preset is None) == (body.gains is None):
         raise HTTPException(422, detail=[{"loc": ["body"], "type": "value_error",
                                           "msg": "give exactly one of preset or gains"}])
@@ -132,9 +149,9 @@ def put_controller(body: ControllerIn, request: Request) -> dict[str, Any]:
         assert body.gains is not None
         gains = replace(ctl["gains"], **body.gains.model_dump())
         preset = "custom"
-    old = _gains_dict(ctl["gains"])
+    old, old_preset = _gains_dict(ctl["gains"]), ctl["preset"]
     _host(request).submit(C.SetGains(gains))
     ctl["gains"], ctl["preset"] = gains, preset
-    request.app.state.audit("controller", {"old": old, "new": _gains_dict(gains),
-                                           "preset": preset})
+    audit(request, "controller", {"old": {"preset": old_preset, "gains": old},
+                                  "new": {"preset": preset, "gains": _gains_dict(gains)}})
     return get_controller(request)

@@ -1,22 +1,25 @@
-"""Logbook and alarms: list events, list alarms, acknowledge an alarm. Under ``/api/v1``."""
+"""Logbook and alarms: list events, list alarms, acknowledge an alarm. Under ``/api/v1``.
+
+Every role may read; acknowledging is for operators, and records who acknowledged.
+"""
 
 from __future__ import annotations
 
 from datetime import datetime
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request
 
+from server.audit import audit
+from server.auth.deps import Operator, PrincipalDep, Viewer
 from server.db import events as repo
 from server.db.errors import RepositoryError
 from server.deps import SessionDep, http_error, unprocessable
-from server.schemas.common import Page
+from server.schemas.common import IdPath, IdQuery, OffsetQuery, Page, TimeQuery
 from server.schemas.events import AlarmAckIn, AlarmOut, EventOut, alarm_out
 
 router = APIRouter(tags=["events"])
 
-# Until the auth issue lands there is one anonymous operator.
-DEFAULT_ACK_USER = "operator"
 
 
 def _check_window(since: datetime | None, until: datetime | None) -> None:
@@ -24,15 +27,15 @@ def _check_window(since: datetime | None, until: datetime | None) -> None:
         raise unprocessable(["query", "since"], "since must be <= until", str(since))
 
 
-@router.get("/events", response_model=Page[EventOut])
+@router.get("/events", response_model=Page[EventOut], dependencies=[Viewer])
 def list_events(
     session: SessionDep,
     kind: Annotated[str | None, Query(max_length=32)] = None,
-    since: Annotated[datetime | None, Query()] = None,
-    until: Annotated[datetime | None, Query()] = None,
-    run_id: Annotated[int | None, Query(ge=1)] = None,
+    since: TimeQuery = None,
+    until: TimeQuery = None,
+    run_id: IdQuery = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: OffsetQuery = 0,
 ) -> Page[EventOut]:
     """Events newest first. Naive datetimes are taken as UTC."""
     _check_window(since, until)
@@ -42,15 +45,15 @@ def list_events(
                           limit=limit, offset=offset)
 
 
-@router.get("/alarms", response_model=Page[AlarmOut])
+@router.get("/alarms", response_model=Page[AlarmOut], dependencies=[Viewer])
 def list_alarms(
     session: SessionDep,
     state: Annotated[Literal["active", "unacked", "all"], Query()] = "active",
-    run_id: Annotated[int | None, Query(ge=1)] = None,
-    since: Annotated[datetime | None, Query()] = None,
-    until: Annotated[datetime | None, Query()] = None,
+    run_id: IdQuery = None,
+    since: TimeQuery = None,
+    until: TimeQuery = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: OffsetQuery = 0,
 ) -> Page[AlarmOut]:
     """``active``: not cleared yet; ``unacked``: not acknowledged yet; newest first."""
     _check_window(since, until)
@@ -60,13 +63,15 @@ def list_alarms(
                           offset=offset)
 
 
-@router.post("/alarms/{alarm_id}/ack", response_model=AlarmOut)
-def ack_alarm(alarm_id: int, session: SessionDep,
+@router.post("/alarms/{alarm_id}/ack", response_model=AlarmOut, dependencies=[Operator])
+def ack_alarm(alarm_id: IdPath, session: SessionDep, request: Request, principal: PrincipalDep,
               body: AlarmAckIn | None = None) -> AlarmOut:
     """Acknowledge; 404 for an unknown alarm, 409 when it was already acknowledged."""
     note = body.note if body is not None else None
+    by = principal.name if principal is not None else "?"
+    audit(request, "alarm.ack", {"alarm_id": alarm_id, "note": note})
     try:
-        alarm = repo.ack_alarm(session, alarm_id, by=DEFAULT_ACK_USER, note=note or None)
+        alarm = repo.ack_alarm(session, alarm_id, by=by[:64], note=note or None)
         out = alarm_out(alarm)
         session.commit()
     except RepositoryError as err:

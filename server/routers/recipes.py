@@ -2,17 +2,22 @@
 
 Mounted by the application under ``/api/v1``. Every write is one transaction: the recipe,
 its new version, its stages and the logbook event commit together or not at all.
+
+Reading is for every role; creating, editing and retiring for engineers.
 """
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, Query, Request, status
 
+from server.audit import audit
+from server.auth.deps import Engineer, Viewer
 from server.db import recipes as repo
 from server.db.errors import RepositoryError
 from server.deps import SessionDep, SettingsDep, http_error, unprocessable
+from server.schemas.common import IdPath
 from server.schemas.recipes import (
     RecipeIn,
     RecipeOut,
@@ -47,14 +52,17 @@ def check_force_limits(body: RecipeIn, settings: Settings) -> None:
                 stage.force_tolerance_n)
 
 
-@router.get("/recipes", response_model=list[RecipeOut])
+@router.get("/recipes", response_model=list[RecipeOut], dependencies=[Viewer])
 def list_recipes(session: SessionDep,
                  include_retired: Annotated[bool, Query()] = False) -> list[RecipeOut]:
     return [recipe_out(r) for r in repo.list_recipes(session, include_retired)]
 
 
-@router.post("/recipes", response_model=RecipeOut, status_code=status.HTTP_201_CREATED)
-def create_recipe(body: RecipeIn, session: SessionDep, settings: SettingsDep) -> RecipeOut:
+@router.post("/recipes", response_model=RecipeOut, status_code=status.HTTP_201_CREATED,
+             dependencies=[Engineer])
+def create_recipe(body: RecipeIn, session: SessionDep, settings: SettingsDep,
+                  request: Request) -> RecipeOut:
+    audit(request, "recipe.create", {"name": body.name})
     check_force_limits(body, settings)
     try:
         recipe = repo.create_recipe(
@@ -65,11 +73,12 @@ def create_recipe(body: RecipeIn, session: SessionDep, settings: SettingsDep) ->
         session.commit()
     except RepositoryError as err:
         raise http_error(err) from None
+    audit(request, "recipe.create", {"recipe_id": out.id, "new_version": out.version})
     return out
 
 
-@router.get("/recipes/{recipe_id}", response_model=RecipeOut)
-def get_recipe(recipe_id: int, session: SessionDep,
+@router.get("/recipes/{recipe_id}", response_model=RecipeOut, dependencies=[Viewer])
+def get_recipe(recipe_id: IdPath, session: SessionDep,
                version: Annotated[int | None, Query(ge=1)] = None) -> RecipeOut:
     try:
         v = repo.get_version(session, recipe_id, version)
@@ -78,8 +87,9 @@ def get_recipe(recipe_id: int, session: SessionDep,
     return recipe_out(v.recipe, v)
 
 
-@router.get("/recipes/{recipe_id}/versions", response_model=list[RecipeVersionOut])
-def list_versions(recipe_id: int, session: SessionDep) -> list[RecipeVersionOut]:
+@router.get("/recipes/{recipe_id}/versions", response_model=list[RecipeVersionOut],
+            dependencies=[Viewer])
+def list_versions(recipe_id: IdPath, session: SessionDep) -> list[RecipeVersionOut]:
     try:
         recipe = repo.get_recipe(session, recipe_id)
     except RepositoryError as err:
@@ -87,12 +97,14 @@ def list_versions(recipe_id: int, session: SessionDep) -> list[RecipeVersionOut]
     return [version_out(v) for v in sorted(recipe.versions, key=lambda v: v.version)]
 
 
-@router.put("/recipes/{recipe_id}", response_model=RecipeOut)
-def update_recipe(recipe_id: int, body: RecipeIn, session: SessionDep,
-                  settings: SettingsDep) -> RecipeOut:
+@router.put("/recipes/{recipe_id}", response_model=RecipeOut, dependencies=[Engineer])
+def update_recipe(recipe_id: IdPath, body: RecipeIn, session: SessionDep,
+                  settings: SettingsDep, request: Request) -> RecipeOut:
     """Store the body as the recipe's next version; earlier versions stay unchanged."""
+    audit(request, "recipe.update", {"recipe_id": recipe_id})
     check_force_limits(body, settings)
     try:
+        old = repo.get_version(session, recipe_id, None).version
         recipe = repo.update_recipe(
             session, recipe_id, name=body.name, part_type=body.part_type,
             description=body.description, note=body.note,
@@ -101,12 +113,16 @@ def update_recipe(recipe_id: int, body: RecipeIn, session: SessionDep,
         session.commit()
     except RepositoryError as err:
         raise http_error(err) from None
+    audit(request, "recipe.update", {"recipe_id": recipe_id, "name": out.name,
+                                     "old_version": old, "new_version": out.version})
     return out
 
 
-@router.delete("/recipes/{recipe_id}", response_model=RecipeOut)
-def retire_recipe(recipe_id: int, session: SessionDep, settings: SettingsDep) -> RecipeOut:
+@router.delete("/recipes/{recipe_id}", response_model=RecipeOut, dependencies=[Engineer])
+def retire_recipe(recipe_id: IdPath, session: SessionDep, settings: SettingsDep,
+                  request: Request) -> RecipeOut:
     """Retire (soft delete): history and old runs keep it; it can no longer start runs."""
+    audit(request, "recipe.retire", {"recipe_id": recipe_id})
     try:
         recipe = repo.retire_recipe(session, recipe_id, cell_id=settings.cell_id)
         out = recipe_out(recipe)

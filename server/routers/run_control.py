@@ -3,6 +3,8 @@
 ``POST /runs`` records the run on the recipe's latest version (so the run keeps that exact
 version) and hands its stages to the loop's sequencer; the loop's events then move the run
 through its stages to completed, stopped or faulted (see server.eventsink).
+
+Everything here is for operators (and above).
 """
 
 from __future__ import annotations
@@ -14,17 +16,20 @@ from fastapi import APIRouter, HTTPException, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from control import commands as C
+from server.audit import audit
+from server.auth.deps import Operator
 from server.db import runs as run_repo
 from server.db.errors import ConflictError, NotFoundError
 from server.db.recipes import get_version_by_id, stage_label
+from server.schemas.common import MAX_DB_INT, IdPath
 from server.status import build_status
 
-router = APIRouter(tags=["runs"])
+router = APIRouter(tags=["runs"], dependencies=[Operator])
 
 
 class RunStartIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    recipe_id: int = Field(ge=1)
+    recipe_id: int = Field(ge=1, le=MAX_DB_INT)
     part_serial: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._-]+$",
                              description="serial number of the part (letters, digits, . _ -)")
 
@@ -49,6 +54,7 @@ def stage_specs(version: Any) -> tuple[C.StageSpec, ...]:
 @router.post("/runs", status_code=201, response_model=RunStartOut)
 def start_run(body: RunStartIn, request: Request) -> RunStartOut:
     app = request.app
+    audit(request, "run.start", {"recipe_id": body.recipe_id, "part_serial": body.part_serial})
     status = build_status(app.state.cell)
     if status["state"] in ("FAULT", "ESTOP", "STARTING"):
         raise HTTPException(409, detail=f"cannot start a run: the cell is {status['state']}"
@@ -80,9 +86,9 @@ def start_run(body: RunStartIn, request: Request) -> RunStartOut:
     app.state.cell.host.submit(C.StartRun(out.id, stages))
     if app.state.viz is not None:  # a child-process loop cannot be read for stage details
         app.state.viz.set_run_stages(out.id, stages)
-    app.state.audit("run.start", {"run_id": out.id, "recipe_id": out.recipe_id,
-                                  "recipe_version_id": out.recipe_version_id,
-                                  "part_serial": out.part_serial})
+    audit(request, "run.start", {"run_id": out.id, "recipe_id": out.recipe_id,
+                                 "recipe_version_id": out.recipe_version_id,
+                                 "part_serial": out.part_serial})
     return out
 
 
@@ -95,8 +101,9 @@ RunAction = Literal["hold", "resume", "stop"]
 
 
 @router.post("/runs/{run_id}/{action}", status_code=202)
-def run_action(run_id: int, action: RunAction, request: Request) -> dict[str, Any]:
+def run_action(run_id: IdPath, action: RunAction, request: Request) -> dict[str, Any]:
     app = request.app
+    audit(request, f"run.{action}", {"run_id": run_id})
     with app.state.db.session() as s:
         try:
             run = run_repo.get_run(s, run_id)
@@ -116,5 +123,4 @@ def run_action(run_id: int, action: RunAction, request: Request) -> dict[str, An
     cmd = {"hold": C.HoldRun(), "resume": C.ResumeRun(),
            "stop": C.StopRun("stopped by operator")}[action]
     app.state.cell.host.submit(cmd)
-    app.state.audit(f"run.{action}", {"run_id": run_id})
     return {"accepted": True, "run_id": run_id, "action": action}

@@ -1,7 +1,7 @@
 """Runs, read side: list, detail with per-stage statistics, force history, CSV export.
 
 Starting, holding and stopping runs talk to the loop and live in the lead's control router;
-they use ``server.db.runs`` for the rows. Mounted under ``/api/v1``.
+they use ``server.db.runs`` for the rows. Mounted under ``/api/v1``. Every role may read.
 """
 
 from __future__ import annotations
@@ -9,12 +9,13 @@ from __future__ import annotations
 import csv
 import io
 from collections.abc import Iterator
-from datetime import datetime
 from typing import Annotated
 
+import numpy as np
 from fastapi import APIRouter, Query
 from fastapi.responses import StreamingResponse
 
+from server.auth.deps import Viewer
 from server.db import runs as repo
 from server.db.errors import RepositoryError
 from server.db.models import SAMPLE_COLUMNS
@@ -22,10 +23,10 @@ from server.db.samples import iter_sample_chunks
 from server.db.session import Database
 from server.deps import DbDep, SessionDep, http_error, unprocessable
 from server.downsample import downsample_run
-from server.schemas.common import Page
+from server.schemas.common import IdPath, IdQuery, OffsetQuery, Page, TimeQuery
 from server.schemas.runs import RunDetail, RunOut, RunStatus, SampleSeries, run_detail, run_out
 
-router = APIRouter(tags=["runs"])
+router = APIRouter(tags=["runs"], dependencies=[Viewer])
 
 # CSV header: the storage names already carry their unit (_s, _n, _mpa, _mm, _rad) except
 # the valve voltages; progress is a fraction, state/alarms/stage/cycle/flags are codes.
@@ -39,13 +40,13 @@ CSV_CHUNK_ROWS = 2000  # ~1 MB of CSV per chunk
 @router.get("/runs", response_model=Page[RunOut])
 def list_runs(
     session: SessionDep,
-    recipe_id: Annotated[int | None, Query(ge=1)] = None,
+    recipe_id: IdQuery = None,
     part_serial: Annotated[str | None, Query(max_length=64)] = None,
     status: Annotated[RunStatus | None, Query()] = None,
-    started_from: Annotated[datetime | None, Query(description="started at or after")] = None,
-    started_to: Annotated[datetime | None, Query(description="started at or before")] = None,
+    started_from: TimeQuery = None,  # started at or after
+    started_to: TimeQuery = None,  # started at or before
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: OffsetQuery = 0,
 ) -> Page[RunOut]:
     """Runs newest first. Naive datetimes are taken as UTC."""
     if started_from is not None and started_to is not None and started_from > started_to:
@@ -59,7 +60,7 @@ def list_runs(
 
 
 @router.get("/runs/{run_id}", response_model=RunDetail)
-def get_run(run_id: int, session: SessionDep) -> RunDetail:
+def get_run(run_id: IdPath, session: SessionDep) -> RunDetail:
     try:
         run = repo.get_run(session, run_id)
         stats = repo.run_stats(session, run_id)
@@ -70,10 +71,12 @@ def get_run(run_id: int, session: SessionDep) -> RunDetail:
 
 @router.get("/runs/{run_id}/samples", response_model=SampleSeries)
 def get_samples(
-    run_id: int,
+    run_id: IdPath,
     session: SessionDep,
-    start: Annotated[float | None, Query(description="wall_time_s, inclusive")] = None,
-    end: Annotated[float | None, Query(description="wall_time_s, inclusive")] = None,
+    start: Annotated[float | None, Query(description="wall_time_s, inclusive",
+                                        allow_inf_nan=False)] = None,
+    end: Annotated[float | None, Query(description="wall_time_s, inclusive",
+                                      allow_inf_nan=False)] = None,
     max_points: Annotated[int, Query(ge=10, le=20000)] = 2000,
 ) -> SampleSeries:
     """Force, target and error over time, min-max downsampled to at most ``max_points``."""
@@ -90,9 +93,18 @@ def get_samples(
     return SampleSeries(
         run_id=run_id, start_s=start, end_s=end, total_samples=series.total_samples,
         points=series.points, downsampled=series.downsampled,
-        wall_time_s=c["wall_time_s"].tolist(), force_n=c["force_n"].tolist(),
-        target_n=c["target_n"].tolist(), error_n=c["error_n"].tolist(),
+        wall_time_s=c["wall_time_s"].tolist(), force_n=_nullable(c["force_n"]),
+        target_n=_nullable(c["target_n"]), error_n=_nullable(c["error_n"]),
     )
+
+
+def _nullable(values: np.ndarray) -> list[float | None]:
+    """JSON has no NaN: a missing value (a faulted sensor's sample) goes out as null."""
+    out: list[float | None] = values.tolist()
+    if not np.isfinite(values).all():
+        for i in np.flatnonzero(~np.isfinite(values)).tolist():
+            out[i] = None
+    return out
 
 
 def _csv_stream(db: Database, run_id: int) -> Iterator[bytes]:
@@ -103,15 +115,20 @@ def _csv_stream(db: Database, run_id: int) -> Iterator[bytes]:
     writer.writerow(CSV_HEADER)
     yield buf.getvalue().encode()
     with db.engine.connect() as conn:
+        # A missing value is an empty cell: SQLite returns it as NULL already, PostgreSQL
+        # keeps the NaN, which is mapped here so both databases give the same file.
+        keeps_nan = conn.dialect.name == "postgresql"
         for rows in iter_sample_chunks(conn, run_id, CSV_COLUMNS, CSV_CHUNK_ROWS):
             buf.seek(0)
             buf.truncate()
+            if keeps_nan:
+                rows = [[None if v != v else v for v in row] for row in rows]
             writer.writerows(rows)
             yield buf.getvalue().encode()
 
 
 @router.get("/runs/{run_id}/samples.csv", response_class=StreamingResponse)
-def get_samples_csv(run_id: int, session: SessionDep, db: DbDep) -> StreamingResponse:
+def get_samples_csv(run_id: IdPath, session: SessionDep, db: DbDep) -> StreamingResponse:
     """Every stored sample of the run, oldest first, streamed (constant server memory)."""
     try:
         repo.get_run(session, run_id)

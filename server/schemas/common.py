@@ -1,10 +1,17 @@
-"""Shared API models: pagination and the base configs for inputs and outputs."""
+"""Shared API models: pagination, the base configs for inputs and outputs, and the input
+types every router uses for ids, offsets, times and text (so hostile values get a 422)."""
 
 from __future__ import annotations
 
-from typing import Generic, TypeVar
+import math
+from datetime import UTC, datetime
+from typing import Annotated, Any, Generic, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi import Path, Query, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 T = TypeVar("T")
 
@@ -12,6 +19,44 @@ T = TypeVar("T")
 INPUT_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False, str_strip_whitespace=True)
 # Outputs: built from ORM rows and repository dataclasses.
 OUTPUT_CONFIG = ConfigDict(from_attributes=True)
+
+# What a database integer holds (SQLite INTEGER, PostgreSQL bigint). A larger id or offset
+# would fail in the driver (a 500); here it is a 422 naming the parameter.
+MAX_DB_INT = 2**63 - 1
+
+
+def _utc(value: datetime | None) -> datetime | None:
+    """Aware datetimes must convert to UTC (e.g. year 1 at +14:00 does not)."""
+    if value is None or value.tzinfo is None:
+        return value
+    try:
+        return value.astimezone(UTC)
+    except (OverflowError, ValueError):
+        raise ValueError("date/time outside the range that can be stored "
+                         "(0001-01-01 .. 9999-12-31 UTC)") from None
+
+
+def _text(value: str, multiline: bool) -> str:
+    """Text must be storable anywhere: valid Unicode (no lone surrogates, which JSON's
+    ``\\ud800`` escapes can produce) and no control characters (NUL breaks PostgreSQL);
+    multi-line text may hold tabs and line breaks."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("text is not valid Unicode (lone surrogate)") from None
+    allowed = "\t\n\r" if multiline else ""
+    bad = next((c for c in value if (ord(c) < 32 or ord(c) == 127) and c not in allowed), None)
+    if bad is not None:
+        raise ValueError(f"text must not contain control characters (found U+{ord(bad):04X})")
+    return value
+
+
+IdPath = Annotated[int, Path(ge=1, le=MAX_DB_INT, description="database id")]
+IdQuery = Annotated[int | None, Query(ge=1, le=MAX_DB_INT)]
+OffsetQuery = Annotated[int, Query(ge=0, le=MAX_DB_INT)]
+TimeQuery = Annotated[datetime | None, Query(), AfterValidator(_utc)]
+SingleLine = AfterValidator(lambda v: _text(v, multiline=False))
+MultiLine = AfterValidator(lambda v: v if v is None else _text(v, multiline=True))
 
 
 class Page(BaseModel, Generic[T]):
@@ -21,3 +66,29 @@ class Page(BaseModel, Generic[T]):
     total: int = Field(ge=0)
     limit: int = Field(ge=1)
     offset: int = Field(ge=0)
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with what JSON cannot carry made printable: non-finite floats as
+    ``"NaN"``/``"Infinity"``/``"-Infinity"``, lone surrogates as ``?``."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            return value.encode("utf-8", "replace").decode("utf-8")
+        return value
+    if isinstance(value, dict):
+        return {json_safe(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+async def validation_error_response(_: Request, exc: Exception) -> JSONResponse:
+    """FastAPI's 422 for request validation errors, safe for every input: its default
+    handler echoes the offending ``input``, and a NaN, an infinity or a lone surrogate there
+    made the response itself fail (a 500 instead of the 422)."""
+    assert isinstance(exc, RequestValidationError)
+    return JSONResponse({"detail": json_safe(jsonable_encoder(exc.errors()))}, status_code=422)

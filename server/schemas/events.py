@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, Field
 
-from server.schemas.common import INPUT_CONFIG, OUTPUT_CONFIG
+from server.schemas.common import INPUT_CONFIG, OUTPUT_CONFIG, MultiLine
 
 
 class EventOut(BaseModel):
@@ -44,7 +44,7 @@ class AlarmOut(BaseModel):
 class AlarmAckIn(BaseModel):
     model_config = INPUT_CONFIG
 
-    note: str | None = Field(default=None, max_length=500)
+    note: Annotated[str | None, MultiLine] = Field(default=None, max_length=500)
 
 
 def alarm_out(alarm: Any) -> AlarmOut:

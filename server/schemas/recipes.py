@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field
 
-from server.schemas.common import INPUT_CONFIG, OUTPUT_CONFIG
+from server.schemas.common import INPUT_CONFIG, OUTPUT_CONFIG, MultiLine, SingleLine
 
 
 class GritAbrasive(BaseModel):
@@ -22,7 +22,8 @@ class GritAbrasive(BaseModel):
     model_config = INPUT_CONFIG
     kind: Literal["grit"]
     grit: int = Field(ge=16, le=20000, description="grit number (400 for 400#)")
-    material: str = Field(default="SiC paper", min_length=1, max_length=100)
+    material: Annotated[str, SingleLine] = Field(default="SiC paper", min_length=1,
+                                                 max_length=100)
 
 
 class FinishAbrasive(BaseModel):
@@ -30,7 +31,7 @@ class FinishAbrasive(BaseModel):
 
     model_config = INPUT_CONFIG
     kind: Literal["finish"]
-    name: str = Field(min_length=1, max_length=100)
+    name: Annotated[str, SingleLine] = Field(min_length=1, max_length=100)
 
 
 Abrasive = Annotated[GritAbrasive | FinishAbrasive, Field(discriminator="kind")]
@@ -69,11 +70,12 @@ class RecipeIn(BaseModel):
 
     model_config = INPUT_CONFIG
 
-    name: str = Field(min_length=1, max_length=100)
-    part_type: str = Field(default="", max_length=100)
-    description: str = Field(default="", max_length=2000)
+    name: Annotated[str, SingleLine] = Field(min_length=1, max_length=100)
+    part_type: Annotated[str, SingleLine] = Field(default="", max_length=100)
+    description: Annotated[str, MultiLine] = Field(default="", max_length=2000)
     stages: list[StageIn] = Field(min_length=1, max_length=20)
-    note: str | None = Field(default=None, max_length=500, description="why this version")
+    note: Annotated[str | None, MultiLine] = Field(default=None, max_length=500,
+                                                   description="why this version")
 
 
 class StageOut(BaseModel):

@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-from server.schemas.common import INPUT_CONFIG, OUTPUT_CONFIG
+from server.schemas.common import INPUT_CONFIG, MAX_DB_INT, OUTPUT_CONFIG
 
 RunStatus = Literal["running", "held", "completed", "stopped", "faulted", "aborted"]
 PART_SERIAL_PATTERN = r"^[A-Za-z0-9._-]+$"
@@ -18,7 +18,7 @@ class RunIn(BaseModel):
 
     model_config = INPUT_CONFIG
 
-    recipe_id: int = Field(ge=1)
+    recipe_id: int = Field(ge=1, le=MAX_DB_INT)
     part_serial: str = Field(min_length=1, max_length=64, pattern=PART_SERIAL_PATTERN)
 
 
@@ -85,9 +85,10 @@ class SampleSeries(BaseModel):
     downsampled: bool
     method: Literal["minmax"] = "minmax"
     wall_time_s: list[float]
-    force_n: list[float]
-    target_n: list[float]
-    error_n: list[float]
+    # null where the sample holds no valid value (a faulted sensor's reading): a gap in a plot
+    force_n: list[float | None]
+    target_n: list[float | None]
+    error_n: list[float | None]
 
 
 # -- building outputs from ORM rows and repository statistics ------------------------------

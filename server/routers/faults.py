@@ -1,0 +1,241 @@
+"""Simulator fault injection at run time: switch the simulated cell's faults on and off.
+
+ENGINEER-ONLY. These endpoints break the cell on purpose (sensors reading NaN, a DAQ that
+fails, valves that do not follow, no air); they exist for tests, commissioning drills and
+training. The router carries no guard of its own: the authentication work adds the
+engineer-role dependency where the router is declared (``APIRouter(tags=["simulator"],
+dependencies=[...])``).
+
+Everything is validated here, synchronously, against ``control.sim.faults`` (the kinds,
+their channels and parameters) BEFORE the command goes to the loop, so a bad request gets
+its 422 at once instead of a refusal event later. A real backend answers 409.
+
+The loop applies ``InjectFault``/``ClearFaults`` at its next cycle boundary and emits a
+``config`` event; these endpoints wait briefly for that event (``applied`` in the answer).
+With the loop in a child process the server cannot read the simulator, so it keeps its own
+record of what was injected (``GET`` says which source it reports).
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from typing import Any, Literal
+
+from fastapi import APIRouter, HTTPException, Request
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
+
+from control import commands as C
+from control.daq import AI_NAMES, AO_NAMES
+from control.events import Event
+from control.sim.faults import CHANNEL_FAULTS, DAQ_FAULTS, FAULT_KINDS, Fault, FaultSet
+from server.audit import audit
+from server.auth.deps import Engineer
+
+router = APIRouter(tags=["simulator"], dependencies=[Engineer])
+
+NOT_SIMULATED = "fault injection needs the simulated cell"
+CONFIRM_TIMEOUT_S = 2.0  # the loop applies commands at its next cycle (30 ms)
+
+FaultKind = Literal[FAULT_KINDS]  # type: ignore[valid-type]
+FaultChannel = Literal[AI_NAMES + AO_NAMES]  # type: ignore[valid-type]
+ParamValue = StrictInt | StrictFloat | None
+
+
+class FaultIn(BaseModel):
+    """A fault to switch on. Channel faults need an input channel; ``valve_stuck`` takes a
+    valve channel or none (both valves); the other DAQ faults take no channel."""
+
+    model_config = ConfigDict(extra="forbid")
+    kind: FaultKind = Field(description="one of control.sim.faults.FAULT_KINDS")
+    channel: FaultChannel | None = Field(default=None, description="input or valve channel")
+    params: dict[str, ParamValue] = Field(
+        default_factory=dict, max_length=8,
+        description="kind-specific parameters (see GET /sim/faults/kinds)")
+
+
+class FaultOut(BaseModel):
+    kind: str
+    channel: str | None
+    params: dict[str, ParamValue]
+
+
+class FaultsOut(BaseModel):
+    simulated: bool = Field(description="the cell is the simulator (faults can be injected)")
+    source: Literal["simulator", "server record", "none"] = Field(
+        description="'simulator': read from the simulator itself (loop in this process); "
+                    "'server record': what this server injected (loop in a child process; "
+                    "a fault with a ``count`` clears itself in the simulator meanwhile)")
+    active: list[FaultOut]
+
+
+class FaultCommandOut(FaultsOut):
+    accepted: bool
+    applied: bool = Field(description="the loop confirmed it within "
+                                      f"{CONFIRM_TIMEOUT_S:.0f} s (else it is still queued)")
+    detail: str
+
+
+class FaultKindOut(BaseModel):
+    kind: str
+    channels: list[str | None]
+    params: dict[str, ParamValue] = Field(description="parameter names and their defaults")
+
+
+# -- the server-side record ---------------------------------------------------------------
+
+
+class FaultRecord:
+    """What this server injected, with the simulator's own replacement rules (a FaultSet
+    that is never applied to anything)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._set = FaultSet(random.Random(0))
+
+    def inject(self, kind: str, channel: str | None, params: dict[str, Any]) -> None:
+        with self._lock:
+            self._set.inject(kind, channel, **params)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._set.clear()
+
+    def active(self) -> list[Fault]:
+        with self._lock:
+            return self._set.active()
+
+
+def _record(request: Request) -> FaultRecord:
+    state = request.app.state
+    rec = getattr(state, "sim_fault_record", None)
+    if rec is None:
+        rec = state.sim_fault_record = FaultRecord()
+    return rec
+
+
+def _simulated(request: Request) -> bool:
+    return request.app.state.settings.backend == "sim"
+
+
+def _host(request: Request) -> Any:
+    return request.app.state.cell.host
+
+
+def _fault_out(f: Fault) -> FaultOut:
+    params = {k: v for k, v in f.params.items()
+              if v is None or (isinstance(v, int | float) and not isinstance(v, bool))}
+    return FaultOut(kind=f.kind, channel=f.channel, params=params)
+
+
+def _current(request: Request) -> FaultsOut:
+    if not _simulated(request):
+        return FaultsOut(simulated=False, source="none", active=[])
+    loop = getattr(_host(request), "loop", None)
+    sim = getattr(getattr(loop, "cell", None), "sim", None)
+    if sim is not None:  # loop thread in this process: ask the simulator itself
+        return FaultsOut(simulated=True, source="simulator",
+                         active=[_fault_out(f) for f in sim.faults])
+    return FaultsOut(simulated=True, source="server record",
+                     active=[_fault_out(f) for f in _record(request).active()])
+
+
+def _validate(body: FaultIn) -> dict[str, Any]:
+    """Run the simulator's own checks on a scratch FaultSet; 422 naming the field if bad."""
+    try:
+        FaultSet(random.Random(0)).inject(body.kind, body.channel, **body.params)
+    except ValueError as exc:
+        msg = str(exc)
+        field = "params" if "parameter" in msg or " must " in msg else "channel"
+        raise HTTPException(422, detail=[{"type": "value_error", "loc": ["body", field],
+                                          "msg": msg, "input": None}]) from None
+    except TypeError as exc:  # defensive: a parameter name the simulator cannot take
+        raise HTTPException(422, detail=[{"type": "value_error", "loc": ["body", "params"],
+                                          "msg": str(exc), "input": None}]) from None
+    return dict(body.params)
+
+
+def _wait_for_loop(request: Request, after_seq: int, match: Any) -> tuple[bool, Event | None]:
+    """Wait for the loop's confirmation (``match(event)`` -> True) or refusal event."""
+    events = _host(request).events
+    deadline = time.monotonic() + CONFIRM_TIMEOUT_S
+    seq = after_seq
+    while time.monotonic() < deadline:
+        for ev in events.since(seq):
+            seq = ev.seq
+            if ev.kind == "command" and ev.data.get("command") in ("InjectFault", "ClearFaults") \
+                    and ev.data.get("accepted") is False:
+                return False, ev
+            if match(ev):
+                return True, ev
+        time.sleep(0.01)
+    return False, None
+
+
+def _require_sim(request: Request) -> None:
+    if not _simulated(request):
+        raise HTTPException(409, detail=NOT_SIMULATED)
+
+
+# -- routes -------------------------------------------------------------------------------
+
+
+@router.get("/sim/faults", response_model=FaultsOut)
+def get_faults(request: Request) -> FaultsOut:
+    """The faults switched on now."""
+    return _current(request)
+
+
+@router.get("/sim/faults/kinds", response_model=list[FaultKindOut])
+def get_fault_kinds() -> list[FaultKindOut]:
+    """Every fault kind, the channels it takes and its parameters with their defaults."""
+    out = [FaultKindOut(kind=k, channels=list(AI_NAMES), params=dict(p))
+           for k, p in CHANNEL_FAULTS.items()]
+    for k, p in DAQ_FAULTS.items():
+        channels: list[str | None] = [None, *AO_NAMES] if k == "valve_stuck" else [None]
+        out.append(FaultKindOut(kind=k, channels=channels, params=dict(p)))
+    return out
+
+
+@router.post("/sim/faults", response_model=FaultCommandOut, status_code=202,
+             responses={409: {"description": NOT_SIMULATED}})
+def inject_fault(body: FaultIn, request: Request) -> FaultCommandOut:
+    """Switch a fault on at the loop's next cycle (one fault per channel / per DAQ kind: a new
+    one replaces the old)."""
+    _require_sim(request)
+    params = _validate(body)
+    host = _host(request)
+    after = host.events.last_seq
+    host.submit(C.InjectFault(body.kind, body.channel, params))
+    applied, ev = _wait_for_loop(
+        request, after, lambda e: e.kind == "config" and e.data.get("fault") == body.kind
+        and e.data.get("channel") == body.channel)
+    if not applied and ev is not None:  # the loop refused it (state or a check we missed)
+        raise HTTPException(409, detail=ev.message)
+    _record(request).inject(body.kind, body.channel, params)
+    audit(request, "sim.fault.inject", {"kind": body.kind, "channel": body.channel,
+                                        "params": params})
+    where = f" on {body.channel}" if body.channel else ""
+    return FaultCommandOut(**_current(request).model_dump(), accepted=True, applied=applied,
+                           detail=f"{body.kind}{where} "
+                                  + ("injected" if applied else "queued for the next cycle"))
+
+
+@router.delete("/sim/faults", response_model=FaultCommandOut, status_code=202,
+               responses={409: {"description": NOT_SIMULATED}})
+def clear_faults(request: Request) -> FaultCommandOut:
+    """Switch every injected fault off at the loop's next cycle. Latched alarms stay until
+    a reset (POST /control/reset)."""
+    _require_sim(request)
+    host = _host(request)
+    after = host.events.last_seq
+    host.submit(C.ClearFaults())
+    applied, ev = _wait_for_loop(
+        request, after, lambda e: e.kind == "config" and e.message == "simulator faults cleared")
+    if not applied and ev is not None:
+        raise HTTPException(409, detail=ev.message)
+    _record(request).clear()
+    audit(request, "sim.fault.clear", {})
+    return FaultCommandOut(**_current(request).model_dump(), accepted=True, applied=applied,
+                           detail="faults cleared" if applied else "queued for the next cycle")
