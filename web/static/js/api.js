@@ -1,7 +1,18 @@
 // REST client for /api/v1. Every error becomes an ApiError carrying the status, a one-line
 // message for toasts, and (for 422) the field errors with their `loc` paths.
+//
+// Authentication (docs/security.md): the browser sends the HMI's session cookie by itself;
+// requests that change state echo the session's CSRF token in X-CSRF-Token; polls say
+// X-Polishcell-Background: 1 so they do not count as operator activity (idle timeout).
 
 const BASE = new URL('api/v1/', document.baseURI);
+const SAFE = new Set(['GET', 'HEAD', 'OPTIONS']);
+
+export const session = {
+  csrf: null,
+  onUnauthorized: null, // (ApiError) => void, set by app.js: back to the login page
+  onActivity: null, // () => void, a request that counts as operator activity succeeded
+};
 
 export class ApiError extends Error {
   constructor(status, detail, message) {
@@ -41,17 +52,22 @@ function detailMessage(status, detail) {
   return `HTTP ${status}`;
 }
 
-export async function api(method, path, { body, query, timeoutMs = 6000 } = {}) {
+export async function api(method, path, { body, query, timeoutMs = 6000, background = false, retried = false } = {}) {
   const ctrl = new AbortController();
   const timer = setTimeout(() => ctrl.abort(), timeoutMs);
+  const headers = {};
+  if (body !== undefined) headers['Content-Type'] = 'application/json';
+  if (!SAFE.has(method) && session.csrf) headers['X-CSRF-Token'] = session.csrf;
+  if (background) headers['X-Polishcell-Background'] = '1';
   let res;
   try {
     res = await fetch(apiUrl(path, query), {
       method,
-      headers: body !== undefined ? { 'Content-Type': 'application/json' } : {},
+      headers,
       body: body !== undefined ? JSON.stringify(body) : undefined,
       signal: ctrl.signal,
       cache: 'no-store',
+      credentials: 'same-origin',
     });
   } catch (err) {
     throw new ApiError(0, null, err.name === 'AbortError'
@@ -66,12 +82,32 @@ export async function api(method, path, { body, query, timeoutMs = 6000 } = {}) 
   }
   if (!res.ok) {
     const detail = data && typeof data === 'object' && 'detail' in data ? data.detail : data;
-    throw new ApiError(res.status, detail, detailMessage(res.status, detail));
+    const err = new ApiError(res.status, detail, detailMessage(res.status, detail));
+    // A stale CSRF token (e.g. after a server restart): fetch the current one, retry once.
+    if (res.status === 403 && !retried && !SAFE.has(method) && /CSRF/i.test(err.message)) {
+      if (await refreshCsrf()) return api(method, path, { body, query, timeoutMs, background, retried: true });
+    }
+    if (res.status === 401) session.onUnauthorized?.(err);
+    throw err;
   }
+  if (!background) session.onActivity?.();
   return data;
 }
 
+/** GET /auth/me: who is logged in; keeps the CSRF token. Counts as activity. */
+export async function whoAmI({ background = false } = {}) {
+  const me = await api('GET', 'auth/me', { background });
+  session.csrf = me.csrf_token || null;
+  return me;
+}
+
+async function refreshCsrf() {
+  try { await whoAmI({ background: true }); return !!session.csrf; } catch { return false; }
+}
+
 export const get = (path, query, opts) => api('GET', path, { ...opts, query });
+/** A poll: does not keep the session alive. */
+export const poll = (path, query, opts) => api('GET', path, { ...opts, query, background: true });
 export const post = (path, body, opts) => api('POST', path, { ...opts, body });
 export const put = (path, body, opts) => api('PUT', path, { ...opts, body });
 export const del = (path, opts) => api('DELETE', path, opts);

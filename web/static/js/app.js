@@ -1,16 +1,17 @@
 // polishcell HMI bootstrap: shell (state banner, alarm bar, connection banner, E-STOP),
 // hash router, telemetry wiring and the 2 s status/alarm polls.
 
-import { get, post, listItems } from './api.js';
-import { store, emit, on, STATE_NAMES } from './store.js';
+import { get, poll, post, listItems, session, whoAmI } from './api.js';
+import { store, emit, on, roleGate, STATE_NAMES } from './store.js';
 import { SampleRing, TelemetryClient } from './telemetry.js';
-import { toast, abrasiveLabel, closeModal } from './ui.js';
+import { toast, abrasiveLabel, closeModal, fmt, fmtForce } from './ui.js';
 import * as live from './views/live.js';
 import * as alarms from './views/alarms.js';
 import * as recipes from './views/recipes.js';
 import * as runs from './views/runs.js';
 import * as runDetail from './views/run.js';
 import * as viewer from './views/viewer.js';
+import * as audit from './views/audit.js';
 
 const POLL_MS = 2000;
 const WINDOW_MAX_S = 60;
@@ -32,6 +33,7 @@ const ROUTES = [
   { re: /^\/runs$/, view: runs, nav: 'runs' },
   { re: /^\/runs\/(\d+)$/, view: runDetail, nav: 'runs', params: (m) => ({ id: +m[1] }) },
   { re: /^\/viewer$/, view: viewer, nav: 'viewer' },
+  { re: /^\/audit$/, view: audit, nav: 'audit' },
 ];
 
 let current = null;
@@ -93,6 +95,7 @@ function applyStatus(st) {
   if (!ring.latest) store.run = st.run && st.run.run_id ? st.run : null;
   emit('status', st);
   renderBanner();
+  renderHealth();
   trackRun(st.run && st.run.run_id ? st.run.run_id : null);
 }
 
@@ -118,24 +121,27 @@ function renderBanner() {
 
   const run = store.run;
   let text = 'No run';
+  let stageText = '';
   let progress = 0;
   if (run && run.run_id) {
     const d = store.runDetail;
     const stage = stageOf(run.stage);
     const n = stageCount();
-    const parts = [`Run ${run.run_id}`];
-    if (d?.recipe_name) parts.push(d.recipe_name);
-    if (d?.part_serial) parts.push(`part ${d.part_serial}`);
-    if (run.stage) parts.push(`stage ${run.stage}${n ? '/' + n : ''}${stage ? ' ' + abrasiveLabel(stage) : ''}`);
-    if (run.cycle) parts.push(`cycle ${run.cycle}${stage?.cycles ? '/' + stage.cycles : ''}`);
-    if (store.runStatus === 'held') parts.push('HELD');
-    text = parts.join(' · ');
+    const sp = [];
+    if (run.stage) sp.push(`Stage ${run.stage}${n ? '/' + n : ''}${stage ? ' ' + abrasiveLabel(stage) : ''}`);
+    if (run.cycle) sp.push(`cycle ${run.cycle}${stage?.cycles ? '/' + stage.cycles : ''}`);
+    if (store.runStatus === 'held') sp.push('HELD');
+    // Line 1: where the process is (what the operator watches); line 2: which run and part.
+    text = sp.join(' · ') || `Run ${run.run_id}`;
+    stageText = [`Run ${run.run_id}`, d?.recipe_name, d?.part_serial ? `part ${d.part_serial}` : null].filter(Boolean).join(' · ');
     progress = Math.max(0, Math.min(1, run.progress || 0));
   }
-  const key = `${text}|${Math.round(progress * 200)}`;
+  const key = `${text}|${stageText}|${Math.round(progress * 200)}`;
   if (key !== lastBanner) {
     lastBanner = key;
     $('sb-run-text').textContent = text;
+    $('sb-run-stage').textContent = stageText;
+    $('sb-run').title = stageText ? `${text}\n${stageText}` : '';
     $('sb-progress').style.width = `${(progress * 100).toFixed(1)}%`;
     $('sb-progress-text').textContent = run && run.run_id ? `cycle ${Math.round(progress * 100)} %` : '';
     $('sb-progress-row').hidden = !(run && run.run_id);
@@ -164,7 +170,7 @@ async function trackRun(runId) {
 
 async function refreshRunDetail(runId) {
   try {
-    const d = await get(`runs/${runId}`);
+    const d = await poll(`runs/${runId}`);
     if (trackedRun !== runId) return;
     store.runDetail = d;
     store.runStatus = d.status;
@@ -182,7 +188,7 @@ async function refreshRunDetail(runId) {
 async function recipeStagesFor(d) {
   if (!d.recipe_id) return null;
   try {
-    const r = await get(`recipes/${d.recipe_id}`, d.recipe_version ? { version: d.recipe_version } : undefined);
+    const r = await poll(`recipes/${d.recipe_id}`, d.recipe_version ? { version: d.recipe_version } : undefined);
     return r.stages || null;
   } catch {
     return null;
@@ -206,7 +212,7 @@ function renderAlarmBar() {
 
 async function pollAlarms() {
   try {
-    store.unacked = listItems(await get('alarms', { state: 'unacked', limit: 100 }));
+    store.unacked = listItems(await poll('alarms', { state: 'unacked', limit: 100 }));
     renderAlarmBar();
     emit('alarms', store.unacked);
   } catch { /* status poll reports connection problems */ }
@@ -220,7 +226,7 @@ export async function pollNow() {
   if (!polling) {
     polling = true;
     try {
-      const st = await get('status', undefined, { timeoutMs: 4000 });
+      const st = await poll('status', undefined, { timeoutMs: 4000 });
       store.httpFailures = 0;
       store.httpOk = true;
       applyStatus(st);
@@ -244,13 +250,52 @@ function requestFrame() {
   framePending = true;
   requestAnimationFrame(frame);
 }
+let lastReadout = 0;
 function frame(now) {
   framePending = false;
   emit('frame', now);
+  if (now - lastReadout >= 100) { // numbers at 10 Hz: readable, not flickering
+    lastReadout = now;
+    renderForce();
+  }
   if (now - lastSlowUpdate > 250) {
     lastSlowUpdate = now;
     renderBanner();
   }
+}
+
+/** The force readout in the banner: always visible, on every screen. */
+function renderForce() {
+  if (!ring.latest) return;
+  const f = ring.value('force_n'), t = ring.value('target_n');
+  const el = $('sb-force');
+  el.textContent = fmtForce(f);
+  el.dataset.t = String(ring.value('wall_time_s')); // which sample is on screen
+  $('sb-target').textContent = fmt(t, 2);
+  $('sb-setpoint').textContent = fmt(ring.value('setpoint_n'), 2);
+  $('sb-error').textContent = fmt(ring.value('error_n'), 2);
+  const box = el.closest('.sb-force');
+  const regulating = store.state === 'REGULATING';
+  const inBand = regulating && Number.isFinite(f) && Math.abs(f - t) <= store.tolerance;
+  box.classList.toggle('in-band', inBand);
+  box.classList.toggle('out-band', regulating && !inBand);
+}
+
+function renderHealth() {
+  const l = store.loop;
+  if (!l) return;
+  const set = (id, text, bad) => {
+    const el = document.querySelector(`[data-testid=${id}]`);
+    el.textContent = text;
+    el.classList.toggle('bad', !!bad);
+  };
+  const dropped = Object.values(l.dropped_samples || {}).reduce((a, b) => a + (+b || 0), 0);
+  set('loop-p99', l.lateness_p99_ms === null ? '—' : `${fmt(l.lateness_p99_ms, 2)} ms`, (l.lateness_p99_ms ?? 0) > (l.period_ms ?? 30) * 0.2);
+  set('loop-max', l.lateness_max_ms === null ? '—' : `${fmt(l.lateness_max_ms, 1)} ms`, (l.lateness_max_ms ?? 0) > (l.period_ms ?? 30));
+  set('loop-overruns', String(l.overruns ?? '—'), (l.overruns ?? 0) > 0);
+  set('loop-compute', l.compute_p99_us === null ? '—' : `${fmt(l.compute_p99_us, 0)} µs`, false);
+  set('loop-dropped', String(dropped), dropped > 0);
+  set('loop-alive', l.alive === false ? 'DEAD' : (l.hosting || 'alive'), l.alive === false);
 }
 
 function onSamples(rows) {
@@ -314,11 +359,95 @@ const telemetry = new TelemetryClient({
     store.wsOpen = false;
     setConnected();
   },
+  onAuthClose(code, reason) {
+    // Ask the API whether the session is still there; a 401 sends us to the login page.
+    whoAmI({ background: true }).then((me) => { store.me = me; renderUser(); })
+      .catch(() => {});
+    if (code === 4403) toast(`Live data refused: ${reason || 'role too low'}`, 'err', 6000);
+  },
   onRetry() {
     store.wsOpen = false;
     setConnected();
   },
 });
+
+// ------------------------------------------------------------------ login session
+let leaving = false;
+/** Back to the login page (session ended, logged out, or never logged in). */
+function goLogin(why = '') {
+  if (leaving) return;
+  leaving = true;
+  const q = new URLSearchParams();
+  if (location.hash && location.hash !== '#/live') q.set('next', location.hash);
+  if (why) q.set('why', why);
+  location.replace(`login.html${q.toString() ? '?' + q : ''}`);
+}
+
+let lastActivityAt = performance.now(); // last request that counted as activity
+let lastTouchAt = 0;
+session.onActivity = () => { lastActivityAt = performance.now(); };
+session.onUnauthorized = (err) => goLogin(err.message);
+
+/** A tap or key press is operator activity: keep the session alive (at most once a minute). */
+function touchSession(force = false) {
+  const now = performance.now();
+  if (!store.me || store.me.auth !== 'session') return;
+  if (!force && now - lastTouchAt < 60_000) return;
+  lastTouchAt = now;
+  whoAmI().then((me) => { store.me = me; renderSessionWarning(); }).catch(() => {});
+}
+
+/** "Session ends in 1:45 — tap anywhere to stay signed in", shown for the last 2 minutes. */
+function renderSessionWarning() {
+  const el = $('session-warning');
+  const me = store.me;
+  if (!me || me.auth !== 'session' || !me.idle_timeout_s) { el.hidden = true; return; }
+  // The server records activity at most once a minute, so count a minute less than the
+  // timeout from our last request, unless the server's own latest answer says more.
+  let left = me.idle_timeout_s * 1000 - 60_000 - (performance.now() - lastActivityAt);
+  if (me.idle_expires_at) left = Math.max(left, new Date(me.idle_expires_at).getTime() - Date.now());
+  if (me.expires_at) left = Math.min(left, new Date(me.expires_at).getTime() - Date.now());
+  const show = left < 120_000;
+  el.hidden = !show;
+  if (show) {
+    const s = Math.max(0, Math.round(left / 1000));
+    $('session-warning-text').textContent = `Your session ends in ${Math.floor(s / 60)}:${String(s % 60).padStart(2, '0')} — tap anywhere to stay signed in`;
+  }
+}
+
+function renderUser() {
+  const me = store.me;
+  $('user-name').textContent = me ? me.username : '';
+  $('user-role').textContent = me ? me.role : '';
+  $('user-chip').hidden = !me;
+  renderNavGates();
+}
+
+/** Screens that need a role (data-role): the nav entry is greyed with the reason, as controls are. */
+function renderNavGates() {
+  document.querySelectorAll('#nav a[data-role]').forEach((a) => {
+    const why = roleGate(a.dataset.role);
+    a.classList.toggle('disabled', !!why);
+    a.setAttribute('aria-disabled', why ? 'true' : 'false');
+    a.title = why ? `${a.dataset.label}: ${why}` : '';
+    const reason = a.querySelector('.nav-gate');
+    reason.textContent = why ? `requires role ${a.dataset.role}` : '';
+    reason.hidden = !why;
+  });
+}
+
+/** A tap on a greyed nav entry says why instead of opening the screen. */
+function onNavClick(e) {
+  const a = e.target.closest('#nav a[aria-disabled=true]');
+  if (!a) return;
+  e.preventDefault();
+  toast(a.title, 'err', 5000);
+}
+
+async function logout() {
+  try { await post('auth/logout'); } catch { /* logged out anyway */ }
+  goLogin();
+}
 
 // ------------------------------------------------------------------ E-STOP
 let lastEstop = 0;
@@ -337,6 +466,7 @@ async function estop() {
     pollNow();
   } catch (err) {
     toast(`E-STOP NOT DELIVERED (${err.message}) — use the hardware emergency stop!`, 'err', 10000);
+    if (err.status === 401) goLogin(`E-STOP NOT DELIVERED: ${err.message} — use the hardware emergency stop`);
   }
 }
 
@@ -347,10 +477,29 @@ function tickClock() {
   $('clock').textContent = `${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}`;
 }
 
-function boot() {
+async function boot() {
   const btn = $('estop');
   btn.addEventListener('pointerdown', (e) => { e.preventDefault(); estop(); });
   btn.addEventListener('click', estop);
+  $('logout').addEventListener('click', logout);
+  $('nav').addEventListener('click', onNavClick);
+  // Any tap or key is operator activity (capture: seen even if a handler stops it).
+  document.addEventListener('pointerdown', () => touchSession(!$('session-warning').hidden), true);
+  document.addEventListener('keydown', () => touchSession(false), true);
+  setInterval(renderSessionWarning, 1000);
+  // Who is logged in, before anything else (a 401 goes to the login page).
+  for (;;) {
+    try {
+      store.me = await whoAmI();
+      lastTouchAt = performance.now();
+      break;
+    } catch (err) {
+      if (err.status === 401) return;
+      setConnected(); // "Connecting to the cell…"
+      await new Promise((r) => setTimeout(r, 2000));
+    }
+  }
+  renderUser();
   window.addEventListener('hashchange', route);
   window.addEventListener('online', () => { telemetry.kick(); pollNow(); });
   document.addEventListener('visibilitychange', () => {

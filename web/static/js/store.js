@@ -1,6 +1,8 @@
 // Shared application state and a tiny event bus. Views subscribe; app.js feeds it from the
 // WebSocket and the /status, /alarms and /runs polls.
 
+export const ROLES = ['viewer', 'operator', 'engineer', 'admin'];
+
 export const STATE_NAMES = ['IDLE', 'PRELOAD', 'APPROACH', 'REGULATING', 'RETRACT', 'FAULT', 'ESTOP'];
 export const ENGAGED_STATES = new Set(['PRELOAD', 'APPROACH', 'REGULATING']);
 
@@ -22,6 +24,24 @@ export const store = {
   activeAlarms: [], // alarms currently present (from /status)
   tolerance: 0.5, // force tolerance of the active stage, N
   cellId: '',
+  me: null, // GET /auth/me: {username, role, auth, csrf_token, idle_timeout_s, ...}
+};
+
+export function hasRole(role) {
+  return !!store.me && ROLES.indexOf(store.me.role) >= ROLES.indexOf(role);
+}
+
+/** '' when the logged-in user has `role` (or higher), else the reason, as the server says it. */
+export function roleGate(role) {
+  if (hasRole(role)) return '';
+  return `requires role ${role}; you are ${store.me ? store.me.role : 'not logged in'}`;
+}
+
+// Which role each control needs (server/auth/deps.py on the matching route).
+const ACTION_ROLE = {
+  enable: 'operator', retract: 'operator', reset: 'operator', start: 'operator', hold: 'operator',
+  resume: 'operator', stop: 'operator', setpoint: 'operator', ack: 'operator',
+  'recipe-edit': 'engineer',
 };
 
 const listeners = new Map();
@@ -45,6 +65,8 @@ export function emit(event, data) {
 export function gate(action) {
   const s = store.state;
   if (!store.connected) return 'no connection to the cell';
+  const needs = ACTION_ROLE[action];
+  if (needs && !hasRole(needs)) return roleGate(needs);
   const runActive = !!(store.run && store.run.run_id) || store.runStatus === 'running' || store.runStatus === 'held';
   const runId = store.run?.run_id;
   switch (action) {

@@ -143,12 +143,14 @@ export class TelemetryClient {
     ws.onopen = () => { this.lastMsgAt = performance.now(); };
     ws.onmessage = (ev) => this._onMessage(ev);
     ws.onerror = () => { /* onclose follows */ };
-    ws.onclose = () => {
+    ws.onclose = (ev) => {
       if (this.ws !== ws) return;
       this.ws = null;
       const wasOpen = this.open;
       this.open = false;
       if (wasOpen) this.h.onClose?.();
+      // 4401: the session ended (or never was); 4403: role too low. The app decides.
+      if (ev.code === 4401 || ev.code === 4403) this.h.onAuthClose?.(ev.code, ev.reason);
       this._scheduleReconnect();
     };
   }

@@ -40,7 +40,8 @@ function showModal(build) {
   closeModal();
   return new Promise((resolve) => {
     const root = document.getElementById('modal-root');
-    const done = (v) => { closeModal(); resolve(v); };
+    // Resolve first: closeModal() resolves a still-pending dialog with null (cancel).
+    const done = (v) => { resolve(v); closeModal(); };
     const { box, focus } = build(done);
     const backdrop = h('div', { class: 'backdrop', testid: 'modal' }, box);
     backdrop.addEventListener('pointerdown', (e) => { if (e.target === backdrop) done(null); });

@@ -1,8 +1,8 @@
 // Alarms: the three states (active, cleared but unacknowledged, acknowledged), acknowledge
 // with an optional note, the full history, and the event log.
 
-import { get, post, listItems, listTotal } from '../api.js';
-import { on } from '../store.js';
+import { get, poll, post, listItems, listTotal } from '../api.js';
+import { on, roleGate } from '../store.js';
 import { h, fill, fmtDateTime, toast, promptModal } from '../ui.js';
 
 const PAGE = 50;
@@ -64,8 +64,9 @@ export function mount(root, params, ctx) {
 
   function alarmRow(a) {
     const st = alarmState(a);
+    const why = roleGate('operator');
     const ack = !a.acked_at
-      ? h('button', { type: 'button', class: 'primary small', testid: 'ack-button', onclick: async (e) => { e.stopPropagation(); if (await acknowledge(a)) { ctx.pollNow(); load(); } } }, 'Acknowledge')
+      ? h('button', { type: 'button', class: 'primary small', testid: 'ack-button', disabled: !!why, title: why ? `Acknowledge: ${why}` : null, onclick: async (e) => { e.stopPropagation(); if (await acknowledge(a)) { ctx.pollNow(); load(); } } }, 'Acknowledge')
       : null;
     return h('tr', { class: `alarm-row state-${st}`, testid: 'alarm-row', dataset: { state: st, code: a.code, id: String(a.id) } },
       h('td', {}, h('span', { class: `chip ${a.severity}` }, a.severity)),
@@ -91,12 +92,13 @@ export function mount(root, params, ctx) {
 
   let seq = 0;
   let lastKey = '';
-  async function load() {
+  async function load(background = false) {
     const my = ++seq;
+    const fetch = background ? poll : get;
     try {
       let resp;
-      if (tab === 'events') resp = await get('events', { limit: PAGE, offset });
-      else resp = await get('alarms', { state: tab, limit: PAGE, offset });
+      if (tab === 'events') resp = await fetch('events', { limit: PAGE, offset });
+      else resp = await fetch('alarms', { state: tab, limit: PAGE, offset });
       if (my !== seq) return;
       const key = `${tab}|${offset}|${JSON.stringify(resp)}`;
       if (key === lastKey) return; // unchanged: do not rebuild under the operator's finger
@@ -105,6 +107,8 @@ export function mount(root, params, ctx) {
       const total = listTotal(resp);
       body.replaceChildren();
       ackAllBtn.hidden = tab === 'events' || !rows.some((a) => !a.acked_at);
+      ackAllBtn.disabled = !!roleGate('operator');
+      ackAllBtn.title = roleGate('operator') ? `Acknowledge: ${roleGate('operator')}` : '';
       if (!rows.length) {
         body.append(h('div', { class: 'empty', testid: 'alarms-empty' }, tab === 'events' ? 'No events.' : tab === 'all' ? 'No alarms recorded.' : 'No alarms here — all clear.'));
       } else if (tab === 'events') {
@@ -130,8 +134,8 @@ export function mount(root, params, ctx) {
     }
   }
 
-  offs.push(on('alarms', () => { if (tab !== 'events' && offset === 0) load(); }));
-  offs.push(on('hello', load));
+  offs.push(on('alarms', () => { if (tab !== 'events' && offset === 0) load(true); }));
+  offs.push(on('hello', () => load(true)));
   load();
   return { unmount() { offs.forEach((f) => f()); } };
 }

@@ -1,23 +1,20 @@
-// Live view: force / pressure / attitude charts at the loop rate, big readouts, cell and run
-// controls with the reason a control is unavailable shown next to it, loop health.
+// Live view: force / pressure / attitude charts at the loop rate (one redraw per animation
+// frame from the typed-array ring), cell, setpoint and run controls, each with the reason it
+// is unavailable shown under it. The big force readout and loop health live in the shell
+// (state banner, rail) so they stay visible while scrolling and on every screen.
 
-import { get, post, put, listItems } from '../api.js';
-import { store, on, gate } from '../store.js';
-import { h, fill, fmt, fmtForce, toast, confirmModal, abrasiveLabel } from '../ui.js';
+import { poll, post, put, listItems } from '../api.js';
+import { store, on, gate, hasRole } from '../store.js';
+import { h, fill, fmt, toast, confirmModal, abrasiveLabel } from '../ui.js';
 import { makeChart, destroyChart, line, timeAxis, valueAxis, COLORS } from '../charts.js';
 
 const WINDOWS = [10, 20, 30, 60];
 const READOUT_MS = 100; // numbers at 10 Hz: readable, not flickering
 
-function kv(label, testid, unit = '') {
-  const v = h('span', { class: 'live-value', testid }, '—');
-  return { el: h('div', { class: 'kv' }, h('div', { class: 'k' }, label), h('div', { class: 'v num' }, v, unit ? h('small', {}, ' ' + unit) : null)), v };
-}
-
 function control(label, testid, cls, onclick) {
   const btn = h('button', { type: 'button', class: cls, testid: `btn-${testid}`, onclick }, label);
   const reason = h('div', { class: 'gate-reason', testid: `gate-${testid}` });
-  return { el: h('div', { class: 'ctl-row' }, btn, reason), btn, reason, label };
+  return { el: h('div', { class: 'ctl-col' }, btn, reason), btn, reason, label };
 }
 
 export function mount(root, params, ctx) {
@@ -57,7 +54,8 @@ export function mount(root, params, ctx) {
     h('div', { class: 'card chart-card' },
       h('div', { class: 'chart-head' }, h('h3', {}, 'Contact force'), h('span', { class: 'spacer' }),
         h('span', { class: 'segs', testid: 'window-select' }, winButtons)),
-      legend([['force', COLORS.force], ['target (ramped)', COLORS.target], ['setpoint', COLORS.setpoint, true], ['tolerance band', COLORS.bandEdge]]),
+      legend([['force', COLORS.force, false, 'legend-force', val('force_n'), 2], ['target', COLORS.target, false, 'legend-target', val('target_n'), 2],
+        ['setpoint', COLORS.setpoint, true, 'legend-setpoint', val('setpoint_n'), 2], ['tol ±', COLORS.bandEdge, false, 'legend-tolerance', () => store.tolerance, 2]]),
       forceEl),
     h('div', { class: 'card chart-card' },
       h('div', { class: 'chart-head' }, h('h3', {}, 'Valve command pressures')),
@@ -69,16 +67,6 @@ export function mount(root, params, ctx) {
       legend([['roll', COLORS.roll, false, 'roll-value', deg('roll_rad'), 1, '°'], ['pitch', COLORS.pitch, false, 'pitch-value', deg('pitch_rad'), 1, '°'],
         ['yaw', COLORS.yaw, false, 'yaw-value', deg('yaw_rad'), 1, '°'], ['u net force', COLORS.u, true, 'u-value', val('u_n'), 1, 'N']]),
       attEl));
-
-  // ---------------------------------------------------------------- readouts
-  const forceValue = h('span', { class: 'rvalue live-value', testid: 'force-value' }, '—');
-  const forceCard = h('div', { class: 'card readout big', testid: 'force-readout' },
-    h('div', { class: 'rlabel' }, 'Contact force'),
-    h('div', {}, forceValue, h('span', { class: 'runit' }, 'N')));
-  const rTarget = kv('Target', 'target-value', 'N');
-  const rSet = kv('Setpoint', 'setpoint-value', 'N');
-  const rErr = kv('Error', 'error-value', 'N');
-  forceCard.append(h('div', { class: 'readout-sub' }, rTarget.el, rSet.el, rErr.el));
 
   // ---------------------------------------------------------------- controls
   const cEnable = control('Enable', 'enable', 'go', () => command('enable'));
@@ -102,20 +90,23 @@ export function mount(root, params, ctx) {
     spDirty = true;
   };
   const spError = h('div', { class: 'field-error', testid: 'setpoint-error', hidden: true });
-  const spApply = h('button', { type: 'button', class: 'primary block', testid: 'setpoint-apply', onclick: applySetpoint }, 'Apply setpoint');
+  const spReason = h('div', { class: 'gate-reason', testid: 'gate-setpoint' });
+  const spApply = h('button', { type: 'button', class: 'primary', testid: 'setpoint-apply', onclick: applySetpoint }, 'Apply');
 
-  const cellCard = h('div', { class: 'card' },
-    h('h3', {}, 'Cell'),
-    h('div', { class: 'ctl-stack' }, cEnable.el, cRetract.el, cReset.el),
-    h('h3', { style: { marginTop: '16px' } }, 'Setpoint (N)'),
+  const runNote = h('div', { class: 'role-note', testid: 'role-note' });
+  const cellNote = h('div', { class: 'role-note' });
+  const cellCard = h('div', { class: 'card ctl-card', testid: 'cell-card' },
+    h('h3', {}, 'Cell'), cellNote,
+    h('div', { class: 'ctl-grid' }, cEnable.el, cRetract.el, cReset.el),
+    h('h3', {}, 'Setpoint'),
     h('div', { class: 'setpoint-row' },
       h('button', { type: 'button', testid: 'setpoint-minus', 'aria-label': 'minus 0.1 N', onclick: () => step(-0.1) }, '−'),
       spInput,
-      h('button', { type: 'button', testid: 'setpoint-plus', 'aria-label': 'plus 0.1 N', onclick: () => step(0.1) }, '+')),
-    spError,
-    h('div', { style: { marginTop: '10px' } }, spApply));
+      h('button', { type: 'button', testid: 'setpoint-plus', 'aria-label': 'plus 0.1 N', onclick: () => step(0.1) }, '+'),
+      spApply),
+    spReason, spError);
 
-  const recipeSel = h('select', { testid: 'run-recipe', 'aria-label': 'Recipe' }, h('option', { value: '' }, 'Loading recipes…'));
+  const recipeSel = h('select', { testid: 'run-recipe', 'aria-label': 'Recipe', class: 'recipe-select' }, h('option', { value: '' }, 'Loading recipes…'));
   const serialInput = h('input', { type: 'text', testid: 'run-serial', placeholder: 'part serial, e.g. PX-0042', autocomplete: 'off', maxlength: 64 });
   const recipeErr = h('div', { class: 'field-error', testid: 'run-recipe-error', hidden: true });
   const serialErr = h('div', { class: 'field-error', testid: 'run-serial-error', hidden: true });
@@ -134,23 +125,13 @@ export function mount(root, params, ctx) {
   serialInput.addEventListener('input', () => { serialErr.hidden = true; serialInput.classList.remove('invalid'); });
   recipeSel.addEventListener('change', () => { recipeErr.hidden = true; recipeSel.classList.remove('invalid'); });
 
-  const runCard = h('div', { class: 'card', testid: 'run-card' },
-    h('h3', {}, 'Run'),
-    h('label', { class: 'field' }, 'Recipe', recipeSel), recipeErr,
-    h('label', { class: 'field', style: { marginTop: '8px' } }, 'Part serial', serialInput), serialErr,
-    h('div', { class: 'ctl-stack', style: { marginTop: '12px' } }, cStart.el, cHold.el, cResume.el, cStop.el));
+  const runCard = h('div', { class: 'card ctl-card', testid: 'run-card' },
+    h('h3', {}, 'Run'), runNote,
+    recipeSel, recipeErr,
+    h('div', { class: 'ctl-grid serial-row' }, h('div', {}, serialInput, serialErr), cStart.el),
+    h('div', { class: 'ctl-grid' }, cHold.el, cResume.el, cStop.el));
 
-  const hP99 = kv('Lateness p99', 'loop-p99', 'ms');
-  const hMax = kv('Lateness max', 'loop-max', 'ms');
-  const hOver = kv('Overruns', 'loop-overruns');
-  const hComp = kv('Compute p99', 'loop-compute', 'µs');
-  const hDrop = kv('Dropped', 'loop-dropped');
-  const hAlive = kv('Loop', 'loop-alive');
-  const healthCard = h('div', { class: 'card', testid: 'loop-health' }, h('h3', {}, 'Loop health'),
-    h('div', { class: 'health' }, hP99.el, hMax.el, hOver.el, hComp.el, hDrop.el, hAlive.el));
-
-  chartsCol.append(healthCard);
-  const side = h('div', { class: 'live-side' }, forceCard, cellCard, runCard);
+  const side = h('div', { class: 'live-side' }, runCard, cellCard);
   root.append(h('div', { class: 'live', testid: 'live-view' }, chartsCol, side));
 
   // ---------------------------------------------------------------- uPlot instances
@@ -183,7 +164,7 @@ export function mount(root, params, ctx) {
   const pressChart = makeChart(pressEl, {
     height: 170,
     scales: { x: { time: true, range: xRange }, y: { range: (u, min, max) => [0, Math.max(0.2, Number.isFinite(max) ? max * 1.15 : 0.2)] } },
-    axes: [timeAxis(), valueAxis('MPa', { values: (u, s) => s.map((v) => v.toFixed(2)) })],
+    axes: [timeAxis(), valueAxis('MPa', { space: 28, values: (u, s) => s.map((v) => v.toFixed(2)) })],
     series: [{}, line('p rodless', COLORS.rodless), line('p rod', COLORS.rod)],
   }, empty(3));
   const attChart = makeChart(attEl, {
@@ -193,11 +174,33 @@ export function mount(root, params, ctx) {
       deg: { range: (u, min, max) => [Math.min(-10, Math.floor(min ?? -10)), Math.max(10, Math.ceil(max ?? 10))] },
       u: { range: (u, min, max) => { const m = Math.max(5, Math.abs(min ?? 0), Math.abs(max ?? 0)) * 1.1; return [-m, m]; } },
     },
-    axes: [timeAxis(), valueAxis('deg', { scale: 'deg' }), valueAxis('N', { scale: 'u', side: 1, grid: { show: false } })],
+    axes: [timeAxis(), valueAxis('deg', { scale: 'deg', space: 28 }), valueAxis('N', { scale: 'u', side: 1, space: 28, grid: { show: false } })],
     series: [{},
       line('roll', COLORS.roll, { scale: 'deg' }), line('pitch', COLORS.pitch, { scale: 'deg' }), line('yaw', COLORS.yaw, { scale: 'deg' }),
       line('u', COLORS.u, { scale: 'u', width: 1.5, dash: [6, 4] })],
   }, empty(5));
+
+  // Fit the three charts into the screen height under the sticky header (a 1280 x 800 panel
+  // shows them all without scrolling); never smaller than readable.
+  const liveEl = root.querySelector('.live');
+  function fitCharts() {
+    const head = document.getElementById('stickyhead').getBoundingClientRect().bottom;
+    const avail = window.innerHeight - head - 32;
+    const cards = [forceEl, pressEl, attEl].map((el) => el.closest('.card'));
+    const chrome = cards.reduce((sum, c, i) => sum + c.offsetHeight - [forceChart, pressChart, attChart][i].height, 0) + 24;
+    // (2 gaps of 12 px between the cards)
+    const budget = Math.max(0, avail - chrome);
+    const hs = [Math.max(190, Math.round(budget * 0.5)), Math.max(100, Math.round(budget * 0.25)), Math.max(100, Math.round(budget * 0.25))];
+    [forceChart, pressChart, attChart].forEach((u, i) => {
+      if (Math.abs(u.height - hs[i]) > 2) u.setSize({ width: u.width, height: hs[i] });
+    });
+    liveEl.dataset.fit = `${avail}`;
+  }
+  window.addEventListener('resize', fitCharts);
+  offs.push(() => window.removeEventListener('resize', fitCharts));
+  offs.push(on('connection', () => setTimeout(fitCharts, 0)));
+  offs.push(on('alarms', fitCharts));
+  requestAnimationFrame(fitCharts);
 
   // ---------------------------------------------------------------- drawing
   let lastVersion = -1;
@@ -218,42 +221,27 @@ export function mount(root, params, ctx) {
   function readouts(now) {
     if (now - lastReadout < READOUT_MS || !ring.latest) return;
     lastReadout = now;
-    const v = (k) => ring.value(k);
-    const f = v('force_n'), t = v('target_n');
-    forceValue.textContent = fmtForce(f);
-    forceValue.dataset.raw = String(f);
-    forceValue.dataset.t = String(v('wall_time_s')); // which sample is on screen (tests, diagnostics)
-    const inBand = store.state === 'REGULATING' && Number.isFinite(f) && Math.abs(f - t) <= store.tolerance;
-    forceCard.classList.toggle('in-band', inBand);
-    rTarget.v.textContent = fmt(t, 2);
-    rSet.v.textContent = fmt(v('setpoint_n'), 2);
-    rErr.v.textContent = fmt(v('error_n'), 2);
     for (const lv of liveVals) lv.el.textContent = fmt(lv.getter(), lv.digits);
-    if (!spDirty && document.activeElement !== spInput) spInput.value = fmt(v('setpoint_n'), 2);
-  }
-
-  function renderHealth() {
-    const l = store.loop;
-    if (!l) return;
-    hP99.v.textContent = fmt(l.lateness_p99_ms, 2);
-    hMax.v.textContent = fmt(l.lateness_max_ms, 2);
-    hOver.v.textContent = String(l.overruns ?? '—');
-    hComp.v.textContent = fmt(l.compute_p99_us, 0);
-    const dropped = Object.values(l.dropped_samples || {}).reduce((a, b) => a + (+b || 0), 0);
-    hDrop.v.textContent = String(dropped);
-    hAlive.v.textContent = l.alive === false ? 'DEAD' : (l.hosting || 'alive');
-    hP99.el.classList.toggle('bad', (l.lateness_p99_ms ?? 0) > (l.period_ms ?? 30) * 0.2);
-    hOver.el.classList.toggle('bad', (l.overruns ?? 0) > 0);
-    hAlive.el.classList.toggle('bad', l.alive === false);
+    if (!spDirty && document.activeElement !== spInput) spInput.value = fmt(ring.value('setpoint_n'), 2);
   }
 
   function renderGates() {
     for (const [c, action] of [[cEnable, 'enable'], [cRetract, 'retract'], [cReset, 'reset'], [cStart, 'start'], [cHold, 'hold'], [cResume, 'resume'], [cStop, 'stop']]) {
       const why = gate(action);
       c.btn.disabled = !!why;
-      c.reason.textContent = why ? `${c.label}: ${why}` : '';
+      // Shown under the button (so without repeating its label; a role reason once per card
+      // in full, short at the button); the full sentence as the button's title.
+      c.reason.textContent = why.replace(/; you are \w+$/, '');
+      c.btn.title = why ? `${c.label}: ${why}` : '';
     }
-    spApply.disabled = !store.connected;
+    const note = store.me && !hasRole('operator')
+      ? `Signed in as ${store.me.username} (${store.me.role}): you can watch; operating the cell requires role operator.` : '';
+    runNote.textContent = note;
+    cellNote.textContent = note;
+    const spWhy = gate('setpoint');
+    spApply.disabled = !!spWhy;
+    spApply.title = spWhy ? `Setpoint: ${spWhy}` : '';
+    spReason.textContent = spWhy && store.connected ? spWhy.replace(/; you are \w+$/, '') : '';
   }
 
   // ---------------------------------------------------------------- actions
@@ -316,7 +304,7 @@ export function mount(root, params, ctx) {
 
   async function loadRecipes() {
     try {
-      const list = listItems(await get('recipes')).filter((r) => !r.retired_at);
+      const list = listItems(await poll('recipes')).filter((r) => !r.retired_at);
       const keep = recipeSel.value || localStorage.getItem('hmi.recipe') || '';
       fill(recipeSel, h('option', { value: '' }, list.length ? 'Choose a recipe…' : 'No recipes'),
         ...list.map((r) => {
@@ -333,13 +321,12 @@ export function mount(root, params, ctx) {
 
   // ---------------------------------------------------------------- wiring
   offs.push(on('frame', (now) => { draw(); readouts(now); }));
-  offs.push(on('status', () => { renderHealth(); renderGates(); }));
+  offs.push(on('status', renderGates));
   offs.push(on('state', renderGates));
   offs.push(on('run', renderGates));
   offs.push(on('connection', renderGates));
   offs.push(on('hello', () => { lastVersion = -1; loadRecipes(); }));
   renderGates();
-  renderHealth();
   loadRecipes();
   draw();
   readouts(performance.now() + READOUT_MS);

@@ -3,6 +3,7 @@
 
 import { get, post, put, del, listItems } from '../api.js';
 import { h, fill, fmt, fmtDateTime, toast, confirmModal, abrasiveLabel } from '../ui.js';
+import { roleGate } from '../store.js';
 
 const NEW_STAGE = () => ({
   abrasive: { kind: 'grit', grit: 400, material: 'SiC paper' },
@@ -31,6 +32,13 @@ export function mount(root, params) {
   }
 }
 
+/** A link to an editing screen, or a greyed button saying why not (needs engineer). */
+function editLink(href, label, cls, testid) {
+  const why = roleGate('engineer');
+  if (why) return h('button', { type: 'button', class: cls.replace('btn', '').trim(), disabled: true, testid, title: `${label}: ${why}` }, label);
+  return h('a', { class: cls, href, testid, onclick: (e) => e.stopPropagation() }, label);
+}
+
 // ------------------------------------------------------------------ list
 function list(root) {
   let showRetired = false;
@@ -43,7 +51,7 @@ function list(root) {
     load();
   });
   root.append(h('div', { class: 'page-head' }, h('h1', {}, 'Recipes'), h('span', { class: 'spacer' }), retiredBtn,
-    h('a', { class: 'btn primary', href: '#/recipes/new', testid: 'recipe-new' }, '+ New recipe')), body);
+    editLink('#/recipes/new', '+ New recipe', 'btn primary', 'recipe-new')), body);
 
   async function load() {
     try {
@@ -63,7 +71,7 @@ function list(root) {
         h('td', { class: 'actions' },
           h('a', { class: 'btn small', href: `#/recipes/${r.id}`, onclick: (e) => e.stopPropagation() }, 'View'),
           ' ',
-          r.retired ? null : h('a', { class: 'btn small primary', href: `#/recipes/${r.id}/edit`, onclick: (e) => e.stopPropagation() }, 'Edit')))))));
+          r.retired ? null : editLink(`#/recipes/${r.id}/edit`, 'Edit', 'btn small primary')))))));
     } catch (err) {
       fill(body, h('div', { class: 'form-error' }, `Could not load recipes: ${err.message}`));
     }
@@ -102,7 +110,7 @@ function viewRecipe(root, id, version) {
       return;
     }
     const isLatest = r.version === r.latest_version;
-    const retire = h('button', { type: 'button', class: 'danger', testid: 'recipe-retire', disabled: r.retired }, 'Retire');
+    const retire = h('button', { type: 'button', class: 'danger', testid: 'recipe-retire', disabled: r.retired || !!roleGate('engineer') }, 'Retire');
     retire.addEventListener('click', async () => {
       const ok = await confirmModal({
         title: `Retire “${r.name}”?`,
@@ -123,9 +131,10 @@ function viewRecipe(root, id, version) {
         h('span', { class: `chip ${isLatest ? 'ok' : 'info'}`, testid: 'recipe-version' }, `version ${r.version}${isLatest ? ' (latest)' : ` of ${r.latest_version}`}`),
         r.retired ? h('span', { class: 'chip retired' }, `retired ${fmtDateTime(r.retired_at)}`) : null,
         h('span', { class: 'spacer' }),
-        r.retired ? null : h('a', { class: 'btn primary', href: `#/recipes/${id}/edit`, testid: 'recipe-edit' }, 'Edit'),
-        h('a', { class: 'btn', href: `#/recipes/${id}/duplicate${isLatest ? '' : `?version=${r.version}`}`, testid: 'recipe-duplicate' }, 'Duplicate'),
-        r.retired ? null : retire),
+        r.retired ? null : editLink(`#/recipes/${id}/edit`, 'Edit', 'btn primary', 'recipe-edit'),
+        editLink(`#/recipes/${id}/duplicate${isLatest ? '' : `?version=${r.version}`}`, 'Duplicate', 'btn', 'recipe-duplicate'),
+        r.retired ? null : retire,
+        roleGate('engineer') ? h('span', { class: 'gate-reason', testid: 'gate-recipe-edit' }, `Changing recipes ${roleGate('engineer')}`) : null),
       h('div', { class: 'card' },
         h('div', { class: 'recipe-meta' },
           h('div', {}, h('h3', {}, 'Part type'), h('div', {}, r.part_type || '—')),
@@ -265,7 +274,8 @@ function editor(root, id, mode) {
         onclick: () => { const last = model.stages[model.stages.length - 1]; model.stages.push(last ? structuredClone(last) : NEW_STAGE()); renderStages(); },
       }, '+ Add stage')),
       h('div', { class: 'sticky-actions' },
-        h('button', { type: 'submit', class: 'go', testid: 'recipe-save' }, mode === 'edit' ? 'Save as new version' : 'Create recipe'),
+        h('button', { type: 'submit', class: 'go', testid: 'recipe-save', disabled: !!roleGate('engineer'), title: roleGate('engineer') || null }, mode === 'edit' ? 'Save as new version' : 'Create recipe'),
+        roleGate('engineer') ? h('span', { class: 'gate-reason', testid: 'gate-recipe-save' }, `Saving ${roleGate('engineer')}`) : null,
         h('a', { class: 'btn', href: id ? `#/recipes/${id}` : '#/recipes' }, 'Cancel')));
     renderStages();
   }

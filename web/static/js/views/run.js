@@ -2,7 +2,7 @@
 // zoom and re-fetch full detail for that window), per-stage statistics, alarms and events,
 // CSV download.
 
-import { get, apiUrl, listItems } from '../api.js';
+import { get, poll, apiUrl, listItems } from '../api.js';
 import { h, fill, fmt, fmtDateTime, fmtDuration, fmtPct, parseTime } from '../ui.js';
 import { makeChart, destroyChart, line, timeAxis, valueAxis, COLORS } from '../charts.js';
 
@@ -45,6 +45,7 @@ export function mount(root, params) {
   const summary = h('div', { class: 'card', testid: 'run-summary-card' }, h('div', { class: 'empty' }, 'Loading…'));
   const chartEl = h('div', { class: 'chart', testid: 'run-chart' });
   const zoomInfo = h('span', { class: 'zoom-hint', testid: 'zoom-info' }, '');
+  const cursorInfo = h('span', { class: 'cursor-info num', testid: 'cursor-info' }, '');
   const zoomOut = h('button', { type: 'button', class: 'small', testid: 'zoom-reset', disabled: true }, 'Whole run');
   const stageZoom = h('span', { class: 'segs' });
   const plotCard = h('div', { class: 'card chart-card' },
@@ -55,8 +56,9 @@ export function mount(root, params) {
         h('span', {}, h('i', { style: { background: COLORS.bandEdge } }), 'tolerance')),
       h('span', { class: 'spacer' }), stageZoom, zoomOut),
     chartEl,
-    h('div', { style: { display: 'flex', gap: '16px', alignItems: 'center', marginTop: '6px' } }, zoomInfo,
-      h('span', { class: 'zoom-hint' }, 'Drag across the plot to zoom in (finer detail is fetched).')));
+    h('div', { class: 'cursor-row' }, cursorInfo),
+    h('div', { style: { display: 'flex', gap: '16px', alignItems: 'center', marginTop: '6px', flexWrap: 'wrap' } }, zoomInfo,
+      h('span', { class: 'zoom-hint' }, 'Drag across the plot (finger or mouse) to zoom in: finer detail is fetched.')));
   const stats = h('div', { class: 'card', testid: 'run-stats' });
   const alarmsBox = h('div', { class: 'card', testid: 'run-alarms' });
   const events = h('div', { class: 'card', testid: 'run-events' });
@@ -80,7 +82,7 @@ export function mount(root, params) {
       height: 360,
       cursor: { drag: { x: true, y: false, setScale: false }, points: { show: false } },
       select: { show: true },
-      legend: { show: true, live: true },
+      legend: { show: false },
       scales: { x: { time: true }, y: { range: (u, min, max) => [Math.min(0, Math.floor(min ?? 0)), Math.max(4, Math.ceil((max ?? 4) + 0.3))] } },
       axes: [timeAxis(), valueAxis('N')],
       series: [
@@ -91,7 +93,15 @@ export function mount(root, params) {
         line('tol −', COLORS.bandEdge, { width: 1, value: (u, v) => fmt(v, 2) }),
       ],
       bands: [{ series: [3, 4], fill: COLORS.band }],
-      hooks: { setSelect: [(u) => { if (u.select.width > 12) zoomFromSelect(u); }] },
+      hooks: {
+        setSelect: [(u) => { if (u.select.width > 12) zoomFromSelect(u); }],
+        // The values under the cursor (or finger), in one readable line under the plot.
+        setCursor: [(u) => {
+          const i = u.cursor.idx;
+          cursorInfo.textContent = i === null || i === undefined || !u.data[0].length ? ''
+            : `${new Date(u.data[0][i] * 1000).toLocaleTimeString()} — force ${fmt(u.data[1][i], 3)} N, target ${fmt(u.data[2][i], 3)} N, error ${fmt(u.data[2][i] - u.data[1][i], 3)} N`;
+        }],
+      },
       plugins: [touchSelectPlugin((u) => zoomFromSelect(u))],
     }, [[], [], [], [], []]);
   }
@@ -106,12 +116,12 @@ export function mount(root, params) {
   }
 
   let seriesSeq = 0;
-  async function loadSeries() {
+  async function loadSeries(background = false) {
     const my = ++seriesSeq;
     const q = { max_points: MAX_POINTS };
     if (zoom) { q.start = zoom[0]; q.end = zoom[1]; }
     try {
-      const s = await get(`runs/${id}/samples`, q, { timeoutMs: 15000 });
+      const s = await (background ? poll : get)(`runs/${id}/samples`, q, { timeoutMs: 15000 });
       if (destroyed || my !== seriesSeq) return;
       ensureChart();
       const n = s.wall_time_s.length;
@@ -173,7 +183,7 @@ export function mount(root, params) {
 
     fill(stats, h('h3', {}, 'Per-stage statistics (steady contact samples)'),
       h('div', { class: 'table-wrap' }, h('table', { class: 'list run-stats' },
-        h('thead', {}, h('tr', {}, ['Stage', 'Status', 'Duration', 'Force target', 'Mean error', 'Std error', 'Max |error|', 'Within tolerance', 'Samples steady / all', 'Alarms'].map((t) => h('th', {}, t)))),
+        h('thead', {}, h('tr', {}, ['Stage', 'Status', 'Duration', 'Force target', 'Mean err', 'Std err', 'Max |err|', 'In tol.', 'Steady / all', 'Alarms'].map((t) => h('th', {}, t)))),
         h('tbody', {}, d.stages.map((s) => h('tr', { testid: 'stage-stats-row' },
           h('td', {}, h('b', {}, `${s.position}. ${s.label}`)),
           h('td', {}, h('span', { class: `chip ${s.status}` }, s.status)),
@@ -190,8 +200,8 @@ export function mount(root, params) {
   async function loadSide() {
     try {
       const [al, ev] = await Promise.all([
-        get('alarms', { state: 'all', run_id: id, limit: 200 }).then(listItems),
-        get('events', { run_id: id, limit: 300 }).then(listItems),
+        poll('alarms', { state: 'all', run_id: id, limit: 200 }).then(listItems),
+        poll('events', { run_id: id, limit: 300 }).then(listItems),
       ]);
       if (destroyed) return;
       fill(alarmsBox, h('h3', {}, `Alarms during the run (${al.length})`),
@@ -211,14 +221,14 @@ export function mount(root, params) {
 
   async function load(first) {
     try {
-      detail = await get(`runs/${id}`);
+      detail = await (first ? get : poll)(`runs/${id}`);
     } catch (err) {
       if (first) fill(summary, h('div', { class: 'form-error' }, `Run ${id}: ${err.message}`));
       return;
     }
     if (destroyed) return;
     renderSummary(detail);
-    if (first || !zoom) loadSeries();
+    if (first || !zoom) loadSeries(!first);
     loadSide();
     clearTimeout(timer);
     if (ACTIVE.has(detail.status)) timer = setTimeout(() => load(false), 3000);
