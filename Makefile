@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: serve test test-fast lint bench system-deps web clean
+.PHONY: serve test test-fast test-storage lint bench system-deps web clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -25,7 +25,14 @@ system-deps:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver postgresql; \
 	fi
 
+# On the first start there is no user at all: ask for the first admin's password here
+# (there is no default password). Without a terminal the server still starts, on loopback,
+# and says how to create one.
 serve: $(VENV)/.installed web
+	@$(VENV)/bin/polishcell users list --json | grep -q '"role": "admin", "disabled": false' || \
+	  { echo "No admin yet: creating user 'admin' (choose its password)."; \
+	    $(VENV)/bin/polishcell users add admin --role admin || \
+	    echo "(no admin created: the server starts, but nobody can log in yet)"; }
 	$(VENV)/bin/polishcell serve
 
 test: $(VENV)/.installed web system-deps
@@ -34,6 +41,12 @@ test: $(VENV)/.installed web system-deps
 
 test-fast: $(VENV)/.installed
 	$(PY) -m pytest -q -m "not slow and not browser"
+
+# Storage on SQLite and a real PostgreSQL the tests start, real storage faults (as root:
+# tmpfs mounts), and the PostgreSQL end-to-end run (docs/reliability.md).
+test-storage: $(VENV)/.installed system-deps
+	$(PY) -m pytest -q tests/test_storage.py tests/test_recipes_api.py tests/test_runs_api.py \
+	  tests/test_storage_faults.py tests/test_postgres_e2e.py
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .

@@ -5,6 +5,8 @@ Run: ``.venv/bin/python bench/bench_server_load.py [--seconds 60] [--clients 50]
 Prints, per hosting: the loop's wake-up lateness p50/p99/max over the run (from the
 recorded samples), missed periods, sample→client latency p50/p99 (sample wall time to
 receipt), messages received, server CPU (utime+stime of the server process / wall time).
+Clients authenticate with the admin API token tests/server_proc.py creates (bearer header on
+REST and on the WebSocket handshake), as an MES would.
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def _client(url: str, end: float, lat: list[float], counts: list[int]) -> None:
-    async with websockets.connect(url, max_size=2**22) as ws:
+async def _client(url: str, end: float, lat: list[float], counts: list[int],
+                  headers: dict[str, str]) -> None:
+    async with websockets.connect(url, max_size=2**22, additional_headers=headers) as ws:
         hello = orjson.loads(await ws.recv())
         i_wall = hello["fields"].index("wall_time_s")
         n = 0
@@ -48,8 +51,9 @@ async def _client(url: str, end: float, lat: list[float], counts: list[int]) -> 
         counts.append(n)
 
 
-async def _rest(url: str, end: float, rate: float, codes: list[int]) -> None:
-    async with httpx.AsyncClient(base_url=url, timeout=5) as c:
+async def _rest(url: str, end: float, rate: float, codes: list[int],
+                headers: dict[str, str]) -> None:
+    async with httpx.AsyncClient(base_url=url, timeout=5, headers=headers) as c:
         nxt = time.time()
         while time.time() < end:
             r = await c.get("/api/v1/status")
@@ -72,13 +76,14 @@ def run(hosting: str, seconds: float, clients: int) -> str:
             ws_url = srv.url.replace("http", "ws") + "/api/v1/ws/telemetry"
 
             async def main() -> None:
-                tasks = [_client(ws_url, end, lat, counts) for _ in range(clients)]
-                tasks.append(_rest(srv.url, end, 20.0, codes))
+                tasks = [_client(ws_url, end, lat, counts, srv.ws_headers)
+                         for _ in range(clients)]
+                tasks.append(_rest(srv.url, end, 20.0, codes, srv.auth_headers))
                 await asyncio.gather(*tasks)
 
             asyncio.run(main())
             cpu = (_cpu_s(srv.proc.pid) - cpu0) / (time.time() - t0)
-            st = httpx.get(srv.url + "/api/v1/status").json()["loop"]
+            st = httpx.get(srv.url + "/api/v1/status", headers=srv.auth_headers).json()["loop"]
         finally:
             srv.stop()
     la = np.array(lat) * 1e3
