@@ -34,10 +34,10 @@ def _stats(rows: np.ndarray) -> str:
             f"compute p50 {np.percentile(comp, 50):5.0f} p99 {np.percentile(comp, 99):5.0f} us")
 
 
-def run_thread(period_s: float, seconds: float, busy: bool) -> str:
+def run_thread(period_s: float, seconds: float, busy: bool, prio: int) -> str:
     cell = create_backend("sim", seed=0, paced=True)
     ring = SampleRing(int(seconds / period_s) + 100)
-    loop = ControlLoop(cell, LoopConfig(period_s=period_s), ring=ring)
+    loop = ControlLoop(cell, LoopConfig(period_s=period_s, realtime_priority=prio), ring=ring)
     reader = loop.ring.reader()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = threading.Event()
@@ -67,11 +67,10 @@ def run_thread(period_s: float, seconds: float, busy: bool) -> str:
     return _stats(rows)
 
 
-def run_process(period_s: float, seconds: float, busy: bool) -> str:
-    from control.loop import LoopConfig as LC
-
+def run_process(period_s: float, seconds: float, busy: bool, prio: int) -> str:
     host = ProcessHost(LoopSpec(backend_options={"seed": 0, "paced": True},
-                                config=LC(period_s=period_s)))
+                                config=LoopConfig(period_s=period_s, realtime_priority=prio),
+                                ring_capacity=int(seconds / period_s) + 100))
     reader = host.ring.reader()
     host.start()
     time.sleep(2.0)  # child start-up
@@ -96,15 +95,22 @@ def run_process(period_s: float, seconds: float, busy: bool) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--realtime-priority", type=int, default=10,
+                    help="SCHED_FIFO priority of the loop thread (the server's default 10; 0 = "
+                         "ordinary scheduling)")
     a = ap.parse_args()
     s = a.seconds
-    print(f"loop wake-up lateness, {s:.0f} s per setup (2-core shared machine)")
-    print(f"thread,  30 ms, idle           : {run_thread(0.030, s, busy=False)}")
-    print(f"thread,  30 ms, busy asyncio   : {run_thread(0.030, s, busy=True)}")
-    print(f"thread,   5 ms, idle           : {run_thread(0.005, s, busy=False)}")
-    print(f"thread,   5 ms, busy asyncio   : {run_thread(0.005, s, busy=True)}")
-    print(f"process, 30 ms, idle           : {run_process(0.030, s, busy=False)}")
-    print(f"process, 30 ms, busy asyncio   : {run_process(0.030, s, busy=True)}")
+    p = tp = a.realtime_priority
+    print(f"loop wake-up lateness, {s:.0f} s per setup (2-core machine), loop thread "
+          f"SCHED_FIFO priority {p or 'none'}")
+    print(f"thread,  30 ms, idle           : {run_thread(0.030, s, False, tp)}")
+    print(f"thread,  30 ms, busy asyncio   : {run_thread(0.030, s, True, tp)}")
+    print(f"thread,   5 ms, idle           : {run_thread(0.005, s, False, tp)}")
+    print(f"thread,   5 ms, busy asyncio   : {run_thread(0.005, s, True, tp)}")
+    print(f"process, 30 ms, idle           : {run_process(0.030, s, False, p)}")
+    print(f"process, 30 ms, busy asyncio   : {run_process(0.030, s, True, p)}")
+    print(f"process,  5 ms, idle           : {run_process(0.005, s, False, p)}")
+    print(f"process,  5 ms, busy asyncio   : {run_process(0.005, s, True, p)}")
 
 
 if __name__ == "__main__":

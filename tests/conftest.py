@@ -107,3 +107,11 @@ def client(app: FastAPI, db: Database) -> Iterator[TestClient]:
         token = create_token(s, "storage-tests", "admin", "tests/conftest.py").secret
     with TestClient(app, headers={"Authorization": f"Bearer {token}"}) as c:
         yield c
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Browser tests run last. Playwright's sync API keeps an asyncio event loop running in
+    the main thread for as long as its session-scoped browser lives, and ``asyncio.run`` (the
+    WebSocket clients of the server, hostile-input and soak tests) refuses to start inside
+    a running loop; the order of everything else is kept."""
+    items.sort(key=lambda item: item.get_closest_marker("browser") is not None)

@@ -98,6 +98,9 @@ def test_live_chart_receives_data_and_force_tracks_status(page, server, shot, lo
         assert gate_text(page, "stop") == "no active run"
         page.wait_for_function(
             "() => document.querySelector('[data-testid=loop-p99]').textContent !== '—'")
+        # Storage health is shown beside the loop's: here the database is fine.
+        assert server.status()["storage"]["state"] == "ok"
+        assert page.inner_text("[data-testid=storage-state]") == "ok"
         shot(page, "live-idle")
 
         # A setpoint outside the cell's limits: the API's 422 message at the input.

@@ -86,6 +86,7 @@ function applyStatus(st) {
   if (!st) return;
   store.status = st;
   store.loop = st.loop || null;
+  store.storage = st.storage || null;
   store.reason = st.reason || '';
   store.activeAlarms = st.alarms || [];
   if (!store.wsOpen || !ring.latest) {
@@ -296,6 +297,16 @@ function renderHealth() {
   set('loop-compute', l.compute_p99_us === null ? '—' : `${fmt(l.compute_p99_us, 0)} µs`, false);
   set('loop-dropped', String(dropped), dropped > 0);
   set('loop-alive', l.alive === false ? 'DEAD' : (l.hosting || 'alive'), l.alive === false);
+  // Storage: "ok", or what the recorder is doing about an outage (samples are never lost
+  // while it spills; the operator should still know the database is down).
+  const sto = store.storage;
+  const stoEl = document.querySelector('[data-testid=storage-state]');
+  if (sto && stoEl) {
+    const pending = (sto.pending_rows || 0) + (sto.spilled_rows || 0);
+    const text = sto.state === 'ok' ? 'ok' : (sto.writable === false ? `DOWN · ${pending} queued` : `catching up · ${pending}`);
+    set('storage-state', text, sto.state !== 'ok');
+    stoEl.title = sto.reason || 'samples are being recorded';
+  }
 }
 
 function onSamples(rows) {

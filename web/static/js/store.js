@@ -15,6 +15,7 @@ export const store = {
   reason: '',
   status: null, // last GET /status
   loop: null,
+  storage: null, // the recorder's storage block from /status
   setpoint: null,
   run: null, // {run_id, stage, cycle, progress} from the status/samples
   runDetail: null, // GET /runs/{id} of the active run
