@@ -291,6 +291,8 @@ class SoakReport:
     recorder_dropped_by_ring: int
     seq_gaps_in_db: int  # missing seqs inside a run's recorded range
     recorder_pending: int  # rows the recorder still holds at the end (healthz)
+    hub_dropped_messages: int  # what the server dropped for slow clients (status telemetry)
+    hub_slow_disconnects: int
     client_errors: list[str]
 
     def lines(self) -> list[str]:
@@ -318,6 +320,8 @@ class SoakReport:
             "slow clients: " + "; ".join(
                 f"{c['kind']}: dropped {c['dropped']}, disconnected {c['disconnects_slow']}x"
                 for c in s.slow),
+            f"server side: {s.hub_dropped_messages} messages dropped for slow clients, "
+            f"{s.hub_slow_disconnects} slow clients disconnected (status telemetry)",
             f"recorder: {s.recorder_missing} samples missing, {s.recorder_duplicates} "
             f"duplicates, {s.recorder_dropped_by_ring} dropped by the ring, {s.seq_gaps_in_db} "
             f"seq gaps inside runs, {s.recorder_pending} pending",
@@ -443,6 +447,8 @@ def _soak(srv: ServerProcess, seconds: float, clients: int, slow: int, rest_rate
         recorder_dropped_by_ring=int(status["loop"]["dropped_samples"].get("recorder", 0)),
         seq_gaps_in_db=gaps,
         recorder_pending=int(health["recorder"]["rows_pending"]),
+        hub_dropped_messages=int(status["telemetry"]["dropped_messages"]),
+        hub_slow_disconnects=int(status["telemetry"]["slow_disconnects"]),
         client_errors=errors[:20],
     )
 

@@ -115,6 +115,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                            max_backlog_s=settings.ws_max_backlog_s)
         info.dropped = lambda: {"recorder": recorder.stats().dropped_by_ring}
         info.storage = recorder.storage_status
+        info.telemetry = hub.stats
 
         app.state.settings = settings
         app.state.db = db

@@ -86,6 +86,7 @@ class TelemetryHub:
         self.clients: set[Client] = set()
         self.messages_sent = 0
         self.disconnected_slow = 0
+        self._dropped_gone = 0  # dropped messages of clients that have left
         self._task: asyncio.Task[None] | None = None
 
     async def start(self) -> None:
@@ -164,7 +165,15 @@ class TelemetryHub:
             pass
         finally:
             self.clients.discard(client)
+            self._dropped_gone += client.dropped_total
             receiver.cancel()
+
+    def stats(self) -> dict[str, int]:
+        """The ``telemetry`` block of ``/api/v1/status``: what slow clients cost them."""
+        return {"clients": len(self.clients), "messages_sent": self.messages_sent,
+                "dropped_messages": self._dropped_gone + sum(c.dropped_total
+                                                             for c in self.clients),
+                "slow_disconnects": self.disconnected_slow}
 
     async def _drain_incoming(self, ws: WebSocket) -> None:
         """Clients have nothing to tell us; read (and bound) what they send until they leave."""

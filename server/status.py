@@ -32,6 +32,8 @@ class CellInfo:
     dropped: Callable[[], dict[str, int]] = field(default=lambda: {})
     # The recorder's live storage block (server.recorder.Recorder.storage_status)
     storage: Callable[[], dict[str, Any] | None] = field(default=lambda: None)
+    # The telemetry hub's counters (server.hub.TelemetryHub.stats)
+    telemetry: Callable[[], dict[str, Any] | None] = field(default=lambda: None)
 
 
 def alarm_list(mask: int) -> list[dict[str, Any]]:
@@ -97,4 +99,4 @@ def build_status(info: CellInfo) -> dict[str, Any]:
                        "message": ALARM_TEXT[Alarm.LOOP_DIED]})
     return {"state": state, "alarms": alarms, "reason": info.last_reason,
             "setpoint_n": setpoint, "sample": sample, "run": run, "loop": loop_stats(info),
-            "storage": info.storage()}
+            "storage": info.storage(), "telemetry": info.telemetry()}

@@ -216,6 +216,12 @@ def test_load_soak(tmp_path: Path) -> None:
     assert rep.lateness_p99_ms < 5.0 and rep.missed_periods <= 3
     assert rep.latency_p99_ms < 1000.0  # includes this (busy) client process's own delays
     assert rep.fast_dropped == 0  # the slow clients cost nobody else a message
+    # The trickling clients are cut off within the minute (by the WebSocket keepalive: a
+    # client that reads that slowly cannot answer the server's pings in time) and they see
+    # it; the server's own counters (GET /status telemetry) say what the hub dropped, and a
+    # client can never have been told of more drops than the hub made.
+    assert sum(c["disconnects_slow"] for c in rep.slow) >= 1
+    assert rep.hub_dropped_messages >= sum(c["dropped"] for c in rep.slow)
     # Memory: the < 5 % growth target is a benchmark figure (bench/bench_soak.py, 10 min,
     # docs/reliability.md); here only what no allocator noise explains, a real leak.
     assert rep.child_rss_growth_pct < 5.0
