@@ -143,12 +143,15 @@ def bench_downsample(folder: Path, n: int, max_points: int = 2000, repeat: int =
         from fastapi import FastAPI
         from fastapi.testclient import TestClient
 
+        from server.auth.deps import Viewer
         from server.routers import runs as runs_router
     except ImportError:
         return
     app = FastAPI()
     app.include_router(runs_router.router, prefix="/api/v1")
     app.state.db = db
+    # The route alone, as a logged-in viewer would reach it: the login is not what is timed.
+    app.dependency_overrides[Viewer.dependency] = lambda: None
     url = f"/api/v1/runs/{run_id}/samples?max_points={max_points}"
     with TestClient(app) as client:
         assert client.get(url).status_code == 200

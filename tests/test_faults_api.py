@@ -176,12 +176,6 @@ DETECTED = [
     ("nan", "roll", {}, {"TILT_SENSOR_INVALID"}, 2),
     ("read_error", None, {}, {"DAQ_READ_ERROR"}, 2),
     ("read_error", None, {"count": 3}, {"DAQ_READ_ERROR"}, 2),
-    ("nan", "force_z", {}, {"FORCE_SENSOR_INVALID"}, 2),
-    ("nan", "roll", {}, {"TILT_SENSOR_INVALID"}, 2),
-    ("read_error", None, {}, {"DAQ_READ_ERROR"}, 2),
-    ("read_error", None, {"count": 3}, {"DAQ_READ_ERROR"}, 2),
-]
-DETECTED = [
     ("stuck", "force_z", {}, {"FORCE_SENSOR_STALE"}, 4),
     ("saturated", "force_z", {"volts": 10.0}, {"FORCE_SENSOR_RANGE"}, 2),
     ("noisy", "force_z", {}, {"OVERFORCE", "FORCE_SENSOR_IMPLAUSIBLE"}, 4),
