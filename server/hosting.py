@@ -19,8 +19,10 @@ import multiprocessing as mp
 import os
 import queue
 import resource
+import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass, field
 from multiprocessing import shared_memory
 from typing import Any, Protocol
@@ -116,8 +118,37 @@ class ThreadHost:
         return repr(self._loop.error) if self._loop.error else None
 
 
+class _StopFlag:
+    """A stop request shared with the child: one byte of shared memory, no lock.
+
+    ``multiprocessing.Event`` takes a lock that a child killed at the wrong moment (SIGTERM,
+    SIGKILL, Ctrl-C) leaves held for ever, and the server's shutdown then hung in
+    ``Event.set()``. A byte cannot be left locked; waiting is polling, at the 20-50 ms the
+    child's threads check anyway.
+    """
+
+    def __init__(self, ctx: Any) -> None:
+        self._v = ctx.RawValue("b", 0)
+
+    def set(self) -> None:
+        self._v.value = 1
+
+    def is_set(self) -> bool:
+        return bool(self._v.value)
+
+    def wait(self, timeout: float) -> bool:
+        if not self._v.value:
+            time.sleep(timeout)
+        return bool(self._v.value)
+
+
 def _child_main(spec: LoopSpec, shm_name: str, cmd_q: Any, evt_q: Any, stop_evt: Any) -> None:
     """Entry point of the loop's child process."""
+    # Ctrl-C at a terminal reaches the whole process group: the server stops this process
+    # in order (valves to retract first). SIGTERM (systemd stops every process of the
+    # service) is an orderly stop too, not an abrupt death.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, lambda *_: stop_evt.set())
     shm = shared_memory.SharedMemory(name=shm_name)
     nbytes = SampleRing.nbytes(spec.ring_capacity)
     ring = SampleRing(spec.ring_capacity, buf=shm.buf[:nbytes], head_buf=shm.buf[nbytes:nbytes + 8])
@@ -204,7 +235,7 @@ class ProcessHost:
         self.events = EventLog()
         self._cmd_q = ctx.Queue()
         self._evt_q = ctx.Queue()
-        self._stop_evt = ctx.Event()
+        self._stop_evt = _StopFlag(ctx)
         self._proc = ctx.Process(target=_child_main, name="polishcell-loop", daemon=True,
                                  args=(spec, self._shm.name, self._cmd_q, self._evt_q,
                                        self._stop_evt))

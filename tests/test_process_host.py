@@ -3,9 +3,13 @@ retracts and exits, so a restarted server is the only one driving the cell."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 import time
 from pathlib import Path
 
+import pytest
 from server_proc import ServerProcess
 
 
@@ -39,3 +43,27 @@ def test_loop_child_exits_when_the_server_is_killed(tmp_path: Path):
     while time.monotonic() < deadline and any(_alive(k) for k in kids):
         time.sleep(0.1)
     assert not any(_alive(k) for k in kids), "loop child outlived the killed server"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "systemd-stop"])
+def test_server_and_loop_child_stop_in_order_when_both_get_the_signal(tmp_path: Path, sig):
+    # Ctrl-C at the terminal and `systemctl stop` signal every process of the server at
+    # once. The server must still shut down in order (valves to retract, consumers, then
+    # the loop process) and exit; it used to hang for ever in the stop request to a child
+    # that had died holding that request's lock.
+    srv = ServerProcess(tmp_path / "data", POLISHCELL_LOOP_HOSTING="process").start()
+    assert srv.proc is not None
+    kids = _children(srv.proc.pid)
+    assert kids
+    for pid in (srv.proc.pid, *kids):
+        os.kill(pid, sig)
+    try:
+        srv.proc.wait(15)
+    except subprocess.TimeoutExpired:
+        srv.kill()
+        pytest.fail(f"server did not exit within 15 s of {sig.name}: {srv.log.read_text()[-800:]}")
+    assert "Application shutdown complete" in srv.log.read_text()
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(_alive(k) for k in kids):
+        time.sleep(0.1)
+    assert not any(_alive(k) for k in kids), "loop child outlived the server"
