@@ -205,6 +205,19 @@ def seed_default_recipes(session: Session) -> Recipe | None:
     if session.scalar(select(func.count()).select_from(Recipe)):
         return None
     data = dict(PLEXIGLASS_RECIPE)
-    return create_recipe(session, name=data["name"], part_type=data["part_type"],
-                         description=data["description"], note=data["note"],
-                         stages=data["stages"])
+
+    def create() -> Recipe:
+        return create_recipe(session, name=data["name"], part_type=data["part_type"],
+                             description=data["description"], note=data["note"],
+                             stages=data["stages"])
+
+    if session.get_bind().dialect.name == "sqlite":
+        return create()  # one file, one writer at a time: no race to lose
+    try:
+        # In a savepoint: cells sharing one plant database may start at the same moment,
+        # and the one that loses the race finds the recipe already there (its name is
+        # unique), which is what it wanted.
+        with session.begin_nested():
+            return create()
+    except (ConflictError, IntegrityError):
+        return None
