@@ -222,14 +222,10 @@ def iter_records(path: Path, offset: int = 0) -> Iterator[tuple[int, np.ndarray]
             f.seek(offset)
         pos = f.tell()
         while True:
-            head = f.read(_RECORD.size)
-            if not head:
+            header = _read_record_header(f, path, pos, dtype)
+            if header is None:
                 return
-            if len(head) < _RECORD.size:
-                raise SpillCorrupt(path, pos, "torn record header")
-            magic, length, crc = _RECORD.unpack(head)
-            if magic != RECORD_MAGIC or length > MAX_RECORD_BYTES or length % dtype.itemsize:
-                raise SpillCorrupt(path, pos, "bad record header")
+            length, crc = header
             payload = f.read(length)
             if len(payload) < length:
                 raise SpillCorrupt(path, pos, "torn record")
@@ -237,6 +233,20 @@ def iter_records(path: Path, offset: int = 0) -> Iterator[tuple[int, np.ndarray]
                 raise SpillCorrupt(path, pos, "checksum mismatch")
             pos = f.tell()
             yield pos, _convert(np.frombuffer(payload, dtype=dtype).copy())
+
+
+def _read_record_header(f: BinaryIO, path: Path, pos: int,
+                        dtype: np.dtype[Any]) -> tuple[int, int] | None:
+    """The next record's (payload length, crc32), checked; None at a clean end of file."""
+    head = f.read(_RECORD.size)
+    if not head:
+        return None
+    if len(head) < _RECORD.size:
+        raise SpillCorrupt(path, pos, "torn record header")
+    magic, length, crc = _RECORD.unpack(head)
+    if magic != RECORD_MAGIC or length > MAX_RECORD_BYTES or length % dtype.itemsize:
+        raise SpillCorrupt(path, pos, "bad record header")
+    return length, crc
 
 
 def scan(path: Path) -> SpillInfo:
@@ -250,14 +260,10 @@ def scan(path: Path) -> SpillInfo:
             dtype = _read_header(f, path)
             while True:
                 pos = f.tell()
-                head = f.read(_RECORD.size)
-                if not head:
+                header = _read_record_header(f, path, pos, dtype)
+                if header is None:
                     break
-                if len(head) < _RECORD.size:
-                    raise SpillCorrupt(path, pos, "torn record header")
-                magic, length, _crc = _RECORD.unpack(head)
-                if magic != RECORD_MAGIC or length > MAX_RECORD_BYTES or length % dtype.itemsize:
-                    raise SpillCorrupt(path, pos, "bad record header")
+                length = header[0]
                 if pos + _RECORD.size + length > size:
                     raise SpillCorrupt(path, pos, "torn record")
                 if first is None and length:
