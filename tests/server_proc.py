@@ -26,6 +26,20 @@ ADMIN_USER = "test-admin"
 ADMIN_PASSWORD = "test-admin-password-" + uuid.uuid4().hex[:8]
 
 
+def eventually(fn: Any, timeout: float, what: str, every_s: float = 0.1) -> Any:
+    """Poll ``fn`` until it returns something truthy. Loop events reach the database through
+    the event sink a little after the live status shows them (tenths of a second, more on a
+    loaded machine), so a test reading the logbook right after a state change waits here."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = fn()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout} s (last: {value!r})")
+        time.sleep(every_s)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -14,7 +14,7 @@ from datetime import UTC, datetime, timedelta
 
 import httpx
 import pytest
-from server_proc import ServerProcess
+from server_proc import ServerProcess, eventually
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError
 
@@ -108,8 +108,11 @@ def test_every_change_is_audited_with_who_where_what_and_outcome(server: ServerP
     # E-STOP, acknowledge its alarm, reset.
     assert req(op, op_name, "POST", "/api/v1/control/estop").status_code == 202
     wait_state(op, {"ESTOP"})
-    alarms = op.get("/api/v1/alarms", params={"state": "unacked"}).json()["items"]
-    estop_alarm = next(a for a in alarms if a["code"] == "ESTOP")
+    # The logbook has the alarm a moment after the live status shows ESTOP.
+    estop_alarm = eventually(
+        lambda: next((a for a in op.get("/api/v1/alarms", params={"state": "unacked"})
+                      .json()["items"] if a["code"] == "ESTOP"), None),
+        timeout=10, what="ESTOP alarm in /alarms")
     r = req(op, op_name, "POST", f"/api/v1/alarms/{estop_alarm['id']}/ack",
             json={"note": "drill"})
     assert r.status_code == 200 and r.json()["acked_by"] == op_name

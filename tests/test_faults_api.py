@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import pytest
 from control_helpers import make_loop
-from server_proc import ServerProcess
+from server_proc import ServerProcess, eventually
 
 from control import commands as C
 from control.allocation import AllocationConfig, Allocator
@@ -138,14 +138,7 @@ class Cell:
                 for row in csv.DictReader(io.StringIO(r.text))]
 
     def poll(self, fn: Any, timeout: float, what: str) -> Any:
-        deadline = time.monotonic() + timeout
-        while True:
-            value = fn()
-            if value:
-                return value
-            if time.monotonic() > deadline:
-                raise AssertionError(f"{what}: not within {timeout} s (last: {value!r})")
-            time.sleep(0.1)
+        return eventually(fn, timeout, what)
 
     def assert_loop_alive(self, storage_ok: bool = True) -> None:
         h = self.c.get("/healthz")

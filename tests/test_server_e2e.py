@@ -18,7 +18,7 @@ import numpy as np
 import orjson
 import pytest
 import websockets
-from server_proc import ServerProcess
+from server_proc import ServerProcess, eventually
 
 SHORT_RECIPE = {
     "name": "short test recipe",
@@ -120,9 +120,9 @@ def test_setpoint_and_estop_reach_the_loop(server: ServerProcess):
     st = c.get("/api/v1/status").json()
     assert st["state"] == "ESTOP"
     assert any(a["code"] == "ESTOP" for a in st["alarms"])
-    alarms = c.get("/api/v1/alarms", params={"state": "active"}).json()
-    items = alarms["items"] if isinstance(alarms, dict) else alarms
-    assert any(a["code"] == "ESTOP" for a in items)
+    eventually(lambda: any(a["code"] == "ESTOP" for a in
+                           c.get("/api/v1/alarms", params={"state": "active"}).json()["items"]),
+               timeout=10, what="ESTOP alarm in /alarms")
     assert c.post("/api/v1/control/reset").status_code == 202
     time.sleep(0.3)
     assert c.get("/api/v1/status").json()["state"] == "IDLE"
