@@ -7,6 +7,7 @@ setpoint; docs/control.md) are scored:
 
 * ``tuned``    the default: preset ``tuned`` with the fuzzy part, gravity compensation on
 * ``no-gc``    the same with ``gravity_compensation=False`` (``--no-gravity-compensation``)
+* ``no-fc``    the same with the drift friction compensation off (``--no-friction-compensation``)
 * ``paper``    the paper's Table 4 constants in newton units (preset ``paper``)
 * ``pid``      preset ``tuned`` with the fuzzy part off (``--controller pid``)
 
@@ -45,6 +46,7 @@ from control.simulate import SimulateOptions, build_loop, run
 CONFIGS: dict[str, dict[str, Any]] = {
     "tuned": {},
     "no-gc": {"gravity_compensation": False},
+    "no-fc": {"friction_compensation": False},
     "paper": {"preset": "paper"},
     "pid": {"controller": "pid"},
 }

@@ -28,6 +28,7 @@ from control.allocation import ROD_MODULATED, AllocationConfig, Allocator, Hyste
 from control.cell import Cell
 from control.daq import DAQError
 from control.events import EventLog
+from control.friction import DriftFrictionCompensator, FrictionCompConfig
 from control.fuzzy_pid import PRESETS, FuzzyPID, FuzzyPIDGains
 from control.gravity import contact_force_scalar
 from control.safety import ALARM_TEXT, WARNINGS, Alarm, SafetyLimits, State, Supervisor
@@ -82,7 +83,13 @@ class LoopConfig:
     # stable, so everything else keeps the linear-stable preset. 1.0 switches this off
     # (docs/control.md, "Tuning and results", with the caveats).
     feed_gain_scale: float = 7.0
-    ramp_s: float = 1.0  # approach force -> target after contact
+    # While feeding only, too: a push of up to 0.35 N in the direction the force drift says
+    # the piston must move next (control.friction; docs/control.md §8). amplitude_n = 0
+    # switches it off.
+    friction_comp: FrictionCompConfig = field(default_factory=FrictionCompConfig)
+    # Approach force -> target after contact, and every setpoint change while regulating,
+    # along a smoothstep of this duration (2 s: first-contact overshoot, docs/control.md §8.4).
+    ramp_s: float = 2.0
     retract_s: float = 0.8  # time in RETRACT before IDLE
     retract_ramp_s: float = 0.4  # pressures move to the retract state over this time
     preset: str = "tuned"
@@ -110,6 +117,7 @@ class ControlLoop:
         self.gains = gains or PRESETS[self.config.preset]
         self.controller = FuzzyPID(self.gains, self.allocator.force_range())
         self._feeding = False  # the controller runs the feed gains (preset × feed_gain_scale)
+        self.friction_comp = DriftFrictionCompensator(self.config.friction_comp)
         self.sequencer = Sequencer(cell.robot, self.events)
         self.stats = LatencyStats()
         self._commands: queue.SimpleQueue[Any] = queue.SimpleQueue()
@@ -308,9 +316,15 @@ class ControlLoop:
             ff = self._target * math.cos(tilt) - (weight + cfg.moving_mass_kg * G_ACC) * cg
             feeding = (st is State.REGULATING and self.sequencer.active
                        and self.sequencer.phase is Phase.FEEDING)
+            # Updated every cycle so its rate filter is warm when feeding starts.
+            fc = self.friction_comp.update(force, dt)
             if feeding is not self._feeding:
                 self._feeding = feeding
                 self.controller.set_gains(self._feed_gains() if feeding else self.gains)
+                # Bumpless: the integral takes over the term being switched on or off.
+                self.controller.pid.shift_integral(-fc if feeding else self._fc_applied)
+            self._fc_applied = fc if feeding else 0.0
+            ff += self._fc_applied
             sat = self._sat_dir
             if st is State.APPROACH:
                 if self._approach_init:
@@ -352,6 +366,8 @@ class ControlLoop:
             sup.check_contact(False, False, dt)
             alloc = self.allocator.retract()
             self.hysteresis.reset()
+            self.friction_comp.reset()
+            self._fc_applied = 0.0
             if st is State.RETRACT and self._state_t < cfg.retract_ramp_s:
                 # Lift off gently: a step to the retract pressures slams the piston onto its
                 # inner stop (an inertial spike of ~80 N on the sensor). Faults skip this.
@@ -384,6 +400,7 @@ class ControlLoop:
             self.on_cycle(self)
 
     _sat_dir = 0
+    _fc_applied = 0.0  # friction compensation in this cycle's command [N]
     _last_warnings = Alarm.NONE
 
     def _finish_cycle(self, t: float, lateness: float, wake: float, prev_state: State,
@@ -418,7 +435,11 @@ class ControlLoop:
             return cfg.approach_force_n
         if cfg.ramp_s <= 0 or self._state_t >= cfg.ramp_s:
             return setpoint
+        # Smoothstep, not linear: the target arrives at the setpoint with zero slope, so the
+        # integral stops climbing gently and the last stick-slip step of the ramp does not
+        # land far above the setpoint (first-contact overshoot, docs/control.md §8.4).
         a = self._state_t / cfg.ramp_s
+        a = a * a * (3.0 - 2.0 * a)
         return self._ramp_from + (setpoint - self._ramp_from) * a
 
     def _feed_gains(self) -> FuzzyPIDGains:
@@ -655,10 +676,14 @@ class ControlLoop:
                 self.supervisor.limits = replace(self.supervisor.limits, **{k: v})
                 cfg.limits = self.supervisor.limits
             elif k in names:
+                if k == "friction_comp" and not isinstance(v, FrictionCompConfig):
+                    raise ValueError(f"friction_comp must be a FrictionCompConfig, got {v!r}")
                 setattr(cfg, k, v)
                 if k in ("tool_weight_n", "moving_mass_kg", "gravity_compensation",
                          "allocation"):
                     self._bias_n = None  # the learned integral no longer applies
+                if k == "friction_comp":
+                    self.friction_comp = DriftFrictionCompensator(v)
                 if k == "allocation":
                     self.allocator = Allocator(v)
                     self.hysteresis = HysteresisCompensator(v)

@@ -40,6 +40,7 @@ class SimulateOptions:
     stage: int | None = None  # 1-based; None = whole recipe
     controller: str = "fuzzy-pid"  # or "pid"
     gravity_compensation: bool = True
+    friction_compensation: bool = True  # control.friction, while the robot feeds
     period_ms: float = 30.0
     preset: str = "tuned"
     max_sim_s: float = 4 * 3600.0
@@ -72,6 +73,8 @@ def build_loop(opts: SimulateOptions, stages: tuple[StageSpec, ...] | None = Non
     cfg = LoopConfig(period_s=opts.period_ms / 1000.0, preset=opts.preset,
                      tool_weight_n=opts.tool_mass_kg * 9.80665,
                      gravity_compensation=opts.gravity_compensation)
+    if not opts.friction_compensation:
+        cfg.friction_comp = replace(cfg.friction_comp, amplitude_n=0.0)
     return ControlLoop(cell, cfg, ring=SampleRing(8192), gains=gains)
 
 

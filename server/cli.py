@@ -20,6 +20,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     opts = SimulateOptions(seed=args.seed, tool_mass_kg=args.tool_mass_kg, stage=args.stage,
                            controller=args.controller,
                            gravity_compensation=not args.no_gravity_compensation,
+                           friction_compensation=not args.no_friction_compensation,
                            period_ms=args.period_ms, preset=args.preset)
     try:
         validate(opts)
@@ -143,6 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--controller", default="fuzzy-pid", help="fuzzy-pid or pid")
     s.add_argument("--preset", default="tuned", help="controller gain preset")
     s.add_argument("--no-gravity-compensation", action="store_true")
+    s.add_argument("--no-friction-compensation", action="store_true",
+                   help="switch off the drift friction compensation (control.friction)")
     s.add_argument("--period-ms", type=float, default=30.0)
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.set_defaults(func=_cmd_simulate)
