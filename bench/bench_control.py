@@ -1,7 +1,7 @@
 """Force-control accuracy on the simulator: the paper's stage 1 over seeds and tool masses.
 
 For every controller configuration the paper's stage 1 (400# paper, 2.5 N, 1200 mm/min,
-10 mm interval, 5° tilt) is run unpaced on the simulated cell for seeds 0..4 and tool masses
+10 mm interval, 5° tilt) is run unpaced on the simulated cell for seeds 0..9 and tool masses
 0.5 / 1.0 / 1.5 kg, and the steady contact samples (robot feeding, force target at the
 setpoint; docs/control.md) are scored:
 
@@ -68,8 +68,9 @@ def _accuracy_job(job: tuple[str, int, float, int]) -> dict[str, Any]:
 
 
 def step_test(seed: int = 0, mass: float = 1.0, f0: float = 2.5, f1: float = 3.0,
-              hold_s: float = 5.0, raw: bool = False) -> dict[str, float]:
-    """Setpoint step f0 -> f1 while regulating on a still part; metrics of the true force."""
+              hold_s: float = 7.0, raw: bool = False) -> dict[str, float]:
+    """Setpoint step f0 -> f1 while regulating on a still part; metrics of the true force
+    over ``hold_s`` after the step (the loop's ramp is 2 s)."""
     loop = build_loop(SimulateOptions(seed=seed, tool_mass_kg=mass))
     loop.config.setpoint_n = f0
     loop.cell.robot.move_to(0.0, 0.0)  # the flat crown, 5° tilt, held still
@@ -95,9 +96,11 @@ def step_test(seed: int = 0, mass: float = 1.0, f0: float = 2.5, f1: float = 3.0
 
 
 def hot_path_cost(n: int = 50000) -> tuple[float, float]:
-    """p50 and p99 [µs] of one cycle's controller + allocation + hysteresis compensation +
-    supervisor checks (the loop's own arithmetic, without the DAQ and the simulator)."""
+    """p50 and p99 [µs] of one cycle's controller + friction compensation + allocation +
+    hysteresis compensation + supervisor checks (the loop's own arithmetic, without the DAQ
+    and the simulator)."""
     from control.allocation import ROD_MODULATED, Allocator, HysteresisCompensator
+    from control.friction import DriftFrictionCompensator
     from control.fuzzy_pid import PRESETS, FuzzyPID
     from control.safety import Supervisor
 
@@ -105,6 +108,7 @@ def hot_path_cost(n: int = 50000) -> tuple[float, float]:
     al = Allocator(ROD_MODULATED)
     hc = HysteresisCompensator(ROD_MODULATED)
     sup = Supervisor()
+    fc = DriftFrictionCompensator()
     rng = np.random.default_rng(0)
     noise = rng.normal(0.0, 0.025, n)
     times = np.empty(n)
@@ -114,7 +118,7 @@ def hot_path_cost(n: int = 50000) -> tuple[float, float]:
         t0 = clock()
         sup.check_inputs((0.1, 0.2, 0.3 + noise[k]), 0.1, 0.2, f, 0.01, 0.02, 0.0)
         sup.check_force(f)
-        out = ctl.update(2.5, f, 0.03, feedforward_n=-10.7)
+        out = ctl.update(2.5, f, 0.03, feedforward_n=-10.7 + fc.update(f, 0.03))
         a = al.allocate(out.u_n)
         hc.apply(a.p_rodless_mpa, a.p_rod_mpa)
         sup.check_saturation(a.saturated, 0.03)
@@ -166,7 +170,7 @@ def _summary(rows: list[dict[str, Any]], block: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=4, help="raster cycles per run (stage 1: 4)")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     ap.add_argument("--masses", type=float, nargs="+", default=[0.5, 1.0, 1.5])
     ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     ap.add_argument("--no-step", action="store_true", help="skip the setpoint-step test")
@@ -192,8 +196,9 @@ def main() -> None:
     _summary(rows, "meas")
     tuned = [r for r in rows if r["config"] == "tuned"]
     p50, p99 = hot_path_cost()
-    print(f"\ncontroller + allocation + hysteresis compensation + supervisor checks, one cycle: "
-          f"p50 {p50:.1f} µs, p99 {p99:.1f} µs (50 000 cycles, this process)")
+    print("\ncontroller + friction compensation + allocation + hysteresis compensation + "
+          f"supervisor checks, one cycle: p50 {p50:.1f} µs, p99 {p99:.1f} µs "
+          "(50 000 cycles, this process)")
     if tuned:
         print(f"loop compute time (read -> write, sim write included), tuned runs: "
               f"p50 {np.median([r['p50_us'] for r in tuned]):.0f} µs, "
@@ -204,7 +209,7 @@ def main() -> None:
         print(f"{'step':10s} {'kg':>4s} {'rise 10-90%':>11s} {'overshoot':>9s} "
               f"{'settle 2%':>9s} {'peak':>6s} {'last-1s mean':>12s} {'last-1s p-p':>11s}")
         for r in step_rows:
-            kind = "raw step" if r["raw"] else "1 s ramp"
+            kind = "raw step" if r["raw"] else "2 s ramp"
             print(f"{kind:10s} {r['mass']:4.1f} {_fmt(r['rise_s']):>9s} s "
                   f"{r['overshoot_pct']:7.1f} % {_fmt(r['settling_s']):>7s} s "
                   f"{r['peak_n']:6.3f} {r['last_s_mean_n']:10.3f} N {r['last_s_ptp_n']:9.3f} N")
