@@ -83,8 +83,8 @@ class LoopConfig:
     # stable, so everything else keeps the linear-stable preset. 1.0 switches this off
     # (docs/control.md, "Tuning and results", with the caveats).
     feed_gain_scale: float = 7.0
-    # While feeding only, too: a push of up to 0.35 N in the direction the force drift says
-    # the piston must move next (control.friction; docs/control.md §8). amplitude_n = 0
+    # Also only while feeding: a push of up to 0.35 N in the direction the force drift says
+    # the piston must move next (control.friction; docs/control.md §8.4). amplitude_n = 0
     # switches it off.
     friction_comp: FrictionCompConfig = field(default_factory=FrictionCompConfig)
     # Approach force -> target after contact, and every setpoint change while regulating,
