@@ -137,15 +137,12 @@ class Cell:
         return [{k: float(v) if v not in ("", "nan") else math.nan for k, v in row.items()}
                 for row in csv.DictReader(io.StringIO(r.text))]
 
-    def poll(self, fn: Any, timeout: float, what: str) -> Any:
-        return eventually(fn, timeout, what)
-
     def assert_loop_alive(self, storage_ok: bool = True) -> None:
         h = self.c.get("/healthz")
         assert h.status_code == 200 or not storage_ok, h.text
         assert h.json()["loop_alive"], h.text
         seq0 = self.status()["sample"]["seq"]
-        self.poll(lambda: self.status()["sample"]["seq"] > seq0 + 5, 3, "new samples")
+        eventually(lambda: self.status()["sample"]["seq"] > seq0 + 5, 3, "new samples")
 
 
 @pytest.fixture(scope="module")
@@ -217,7 +214,7 @@ def test_samples_after_a_nan_fault_are_still_recorded(cell: Cell) -> None:
     assert plot.status_code == 200, plot.text
     assert None in plot.json()["force_n"]  # the gap, as JSON null
     later = cell.start_feeding()
-    cell.poll(lambda: len(cell.samples(later)) > 30, 5, "samples of the next run")
+    eventually(lambda: len(cell.samples(later)) > 30, 5, "samples of the next run")
     cell.to_idle()
 
 
@@ -239,10 +236,10 @@ def test_valve_not_following_is_caught_when_the_tool_does_not_lift_off(cell: Cel
 def _assert_safe_and_reported(cell: Cell, run_id: int, codes: set[str],
                               check_samples: bool = True) -> None:
     # An alarm that names the fault.
-    active = cell.poll(lambda: cell.alarm_codes() & codes, 5, f"active alarm in {codes}")
+    active = eventually(lambda: cell.alarm_codes() & codes, 5, f"active alarm in {codes}")
     assert active
     # The run faulted, with the reason.
-    run = cell.poll(lambda: (r := cell.run(run_id))["status"] == "faulted" and r,
+    run = eventually(lambda: (r := cell.run(run_id))["status"] == "faulted" and r,
                     5, "run faulted")
     assert run["reason"], run
     if check_samples:
@@ -261,7 +258,7 @@ def _check_first_fault_sample(cell: Cell, run_id: int, codes: set[str]) -> None:
                 return row, rows[i - 1] if i else None
         return None
 
-    row, before = cell.poll(first_fault, 5, "a recorded FAULT sample")
+    row, before = eventually(first_fault, 5, "a recorded FAULT sample")
     assert (row["v_rodless_v"], row["v_rod_v"]) == pytest.approx(retract_volts(), abs=1e-9)
     assert before is not None and before["state"] != fault_state
     mask = int(row["alarms"])
@@ -331,7 +328,7 @@ def test_bad_fault_requests_get_422_at_once_and_change_nothing(
     assert r.status_code == 422, r.text
     assert where in r.text
     assert cell.c.get("/api/v1/sim/faults").json() == before
-    cell.poll(lambda: cell.status()["sample"]["seq"] > seq, 2, "the loop runs on")
+    eventually(lambda: cell.status()["sample"]["seq"] > seq, 2, "the loop runs on")
 
 
 def test_non_finite_fault_parameters_are_refused(cell: Cell) -> None:
@@ -364,7 +361,7 @@ def test_inject_list_and_clear(cell: Cell) -> None:
     assert sorted((f["kind"], f["channel"]) for f in got["active"]) == [
         ("stuck", "force_x"), ("valve_stuck", "valve_rod")]
     # The loop logged the injections.
-    cell.poll(lambda: any("simulator fault injected: valve_stuck" in e["message"]
+    eventually(lambda: any("simulator fault injected: valve_stuck" in e["message"]
                           for e in cell.c.get("/api/v1/events",
                                               params={"kind": "config"}).json()["items"]),
               5, "config event in the logbook")
