@@ -67,7 +67,7 @@ def test_without_friction_compensation_the_force_is_worse(tuned: dict[str, Any])
     off = _stage1(friction_compensation=False)
     assert off["run_status"] == "completed"
     on_t, off_t = tuned["true_force"], off["true_force"]
-    # Measured (seed 0, 1 kg, one cycle): ±0.2 N 97.5 % -> 95.0 %, RMS 0.091 -> 0.104 N.
+    # Measured (seed 0, 1 kg, one cycle): ±0.2 N 97.1 % -> 94.3 %, RMS 0.096 -> 0.105 N.
     assert off_t["within_0_2n"] <= on_t["within_0_2n"] - 0.01
     assert off_t["rms_error_n"] > on_t["rms_error_n"]
 

@@ -433,6 +433,33 @@ def test_path_error_amplitude_is_a_few_tenths_of_a_mm() -> None:
     assert s.gap_mm == pytest.approx(15.0 + s.path_error_mm, abs=1e-9)
 
 
+def _error_along_a_cycle(cell: Cell, seconds: float = 30.0) -> np.ndarray:
+    cell.robot.start_cycle(PathSpec())
+    wait_robot(cell, *RETRACT)
+    cell.robot.feed(True)
+    errs = []
+    for _ in range(int(seconds / 0.5)):
+        run(cell, 0.5, *RETRACT)
+        errs.append(cell.sim.state().path_error_mm)
+    cell.robot.park()
+    wait_robot(cell, *RETRACT)
+    return np.array(errs)
+
+
+@pytest.mark.parametrize("repeat_mm", [0.07, 0.0])
+def test_the_path_error_repeats_from_cycle_to_cycle_but_for_the_robots_repeatability(
+        repeat_mm: float) -> None:
+    """Two cycles over the same path meet the same error at the same place, within twice
+    the non-repeatable bound; with that bound at 0 exactly the same."""
+    cell = create_sim_cell(seed=3, path_repeat_error_amplitude_m=repeat_mm * 1e-3)
+    first, second = _error_along_a_cycle(cell), _error_along_a_cycle(cell)
+    diff = np.abs(first - second)
+    assert np.ptp(first) > 0.05  # the repeatable error itself is there
+    assert np.max(diff) <= 2 * repeat_mm + 1e-9
+    if repeat_mm:
+        assert np.max(diff) > 0.2 * repeat_mm  # redrawn, not a constant offset
+
+
 # --- faults ------------------------------------------------------------------------------
 
 

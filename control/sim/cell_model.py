@@ -92,7 +92,7 @@ class SimCell:
         self.clock = clock
         self.channel_map = channel_map or ChannelMap()
         self._lock = threading.RLock()
-        streams = np.random.SeedSequence(seed).spawn(6)
+        streams = np.random.SeedSequence(seed).spawn(7)
         self.part = Part(params)
         self.path_error = PathError(params, np.random.default_rng(streams[0]))
         self.valves = (Valve(params, _py_rng(streams[1]), "valve_rodless"),
@@ -104,7 +104,7 @@ class SimCell:
         self.dac = Converter(params.dac_bits, params.dac_range_v)
         self.geometry = ChamberGeometry(params)
         self.robot = SimRobot(params, self.part, self.path_error, sync=self.sync,
-                              lock=self._lock)
+                              lock=self._lock, rng=np.random.default_rng(streams[6]))
         self._events: deque[tuple[float, float, float]] = deque()
         self._coef: dict[float, tuple[float, float, float]] = {}
         # Initial state: valves steady at the initial outputs, the robot at clearance (no

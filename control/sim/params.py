@@ -151,6 +151,10 @@ class SimParams:
     path_error_min_wavelength_m: float = 0.020
     path_error_max_wavelength_m: float = 0.300
     pose_error_amplitude_rad: float = math.radians(0.1)  # roll/pitch error bound on the path
+    # The part of that height error that does not repeat from one cycle to the next (servo
+    # and repeatability): redrawn at every cycle, same construction, this bound. About the
+    # IRB 6660's 0.07 mm position repeatability; the rest of the error repeats every pass.
+    path_repeat_error_amplitude_m: float = 0.07e-3
 
     # --- part: curved plexiglass 250 x 200 x 20 mm (paper Table 3 / REFERENCE) -----------
     part_length_m: float = 0.250  # along x, the raster's pass direction
@@ -191,7 +195,8 @@ class SimParams:
             "viscous_damping_n_s_per_m", "friction_coulomb_n", "end_stop_damping_n_s_per_m",
             "contact_damping_n_s_per_m", "spin_friction_coefficient", "force_offset_max_n",
             "force_noise_n", "tilt_noise_rad", "orientation_blend_m", "path_error_amplitude_m",
-            "pose_error_amplitude_rad", "part_drop_x_m", "part_drop_y_m", "part_twist_m",
+            "path_repeat_error_amplitude_m", "pose_error_amplitude_rad", "part_drop_x_m",
+            "part_drop_y_m", "part_twist_m",
         )
         for name in must_be_non_negative:
             if getattr(self, name) < 0:

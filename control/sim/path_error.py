@@ -7,6 +7,8 @@ scaled so that Σ|A_k| equals ``path_error_amplitude_m`` - |e| never exceeds it 
 peak is a bit below. Such an error (robot calibration, joint compliance, CAD-to-part
 mismatch) changes the pad compression at up to ~2 mm/s at 20 mm/s feed, which is exactly
 what the force loop has to reject. The same construction gives small roll/pitch errors.
+The error repeats on every cycle over the same path; the robot adds a smaller share that
+does not (``SimRobot``, ``path_repeat_error_amplitude_m``, the same ``SmoothError``).
 """
 
 from __future__ import annotations

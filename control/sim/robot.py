@@ -3,9 +3,11 @@
 The robot holds the actuator body so that, with the piston at extension z, the pad sits
 ``gap − z`` away from the part along the axis, where
 
-    gap = contact_extension + path_error(s) + lift
+    gap = contact_extension + path_error(s) + repeat_error(s) + lift
 
-(contact at mid-stroke when the robot is on the path, ``lift`` > 0 while rapid moving). It
+(contact at mid-stroke when the robot is on the path, ``lift`` > 0 while rapid moving;
+``path_error`` is the same on every cycle, ``repeat_error`` - the robot's non-repeatable
+share, ``path_repeat_error_amplitude_m`` - is redrawn at every ``start_cycle``). It
 time-advances only inside the cell's integrator (``advance``), so it moves in sim time:
 
 * ``start_cycle``: rapid move to the path start - lift to clearance, traverse (smooth
@@ -35,7 +37,7 @@ from control.sim import frames
 from control.sim.frames import R_COSPHI, R_X, R_Y, R_ZS
 from control.sim.params import SimParams
 from control.sim.part import Part
-from control.sim.path_error import PathError
+from control.sim.path_error import PathError, SmoothError
 from control.sim.toolpath import ToolPath, build_tool_path
 
 
@@ -87,10 +89,14 @@ class _Rapid:
 class SimRobot:
     def __init__(self, params: SimParams, part: Part, errors: PathError,
                  sync: Callable[[], None] | None = None,
-                 lock: threading.RLock | None = None) -> None:
+                 lock: threading.RLock | None = None,
+                 rng: np.random.Generator | None = None) -> None:
         self.params = params
         self.part = part
         self.errors = errors
+        # Draws the non-repeatable share of the path error, a fresh one every cycle.
+        self._rng = rng or np.random.default_rng(0)
+        self._repeat_error: SmoothError | None = None
         self._sync = sync or (lambda: None)
         # The cell's lock: commands may come from another thread than the integrator's.
         self._lock = lock or threading.RLock()
@@ -169,7 +175,21 @@ class SimRobot:
             self._feed_mm_s = spec.feed_mm_min / 60.0
             self._feed_on = False
             self.cos_theta = math.cos(spec.tilt_rad)
-            self._start_rapid(path.records[0], float(path.error_mm[0]), 0.0, path)
+            self._repeat_error = self._draw_repeat_error()
+            self._start_rapid(path.records[0], float(path.error_mm[0]) + self._repeat_mm(0.0),
+                              0.0, path)
+
+    def _draw_repeat_error(self) -> SmoothError | None:
+        p = self.params
+        if p.path_repeat_error_amplitude_m <= 0.0:
+            return None
+        return SmoothError(self._rng, p.path_repeat_error_amplitude_m * 1000.0,
+                           p.path_error_components, p.path_error_min_wavelength_m * 1000.0,
+                           p.path_error_max_wavelength_m * 1000.0)
+
+    def _repeat_mm(self, s_mm: float) -> float:
+        rep = self._repeat_error
+        return float(rep(s_mm)) if rep is not None else 0.0
 
     def feed(self, on: bool) -> None:
         with self._lock:
@@ -309,6 +329,8 @@ class SimRobot:
         np.minimum(s, path.length_mm, out=s)
         cp = np.interp(s, path.s_mm, path.cos_phi)
         err = np.interp(s, path.s_mm, path.error_mm)
+        if self._repeat_error is not None:
+            err += self._repeat_error(s)
         cps.extend(cp.tolist())
         gaps.extend(((self._zc_mm + self.lift_mm + err) * 1e-3).tolist())
         self.s_mm = float(s[-1])
