@@ -8,6 +8,7 @@ setpoint; docs/control.md) are scored:
 * ``tuned``    the default: preset ``tuned`` with the fuzzy part, gravity compensation on
 * ``no-gc``    the same with ``gravity_compensation=False`` (``--no-gravity-compensation``)
 * ``no-fc``    the same with the drift friction compensation off (``--no-friction-compensation``)
+* ``no-ilc``   the same with the learned path feed-forward off (``--no-path-learning``)
 * ``paper``    the paper's Table 4 constants in newton units (preset ``paper``)
 * ``pid``      preset ``tuned`` with the fuzzy part off (``--controller pid``)
 
@@ -47,6 +48,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "tuned": {},
     "no-gc": {"gravity_compensation": False},
     "no-fc": {"friction_compensation": False},
+    "no-ilc": {"path_learning": False},
     "paper": {"preset": "paper"},
     "pid": {"controller": "pid"},
 }

@@ -31,6 +31,7 @@ from control.events import EventLog
 from control.friction import DriftFrictionCompensator, FrictionCompConfig
 from control.fuzzy_pid import PRESETS, FuzzyPID, FuzzyPIDGains
 from control.gravity import contact_force_scalar
+from control.ilc import PathLearner, PathLearningConfig
 from control.safety import ALARM_TEXT, WARNINGS, Alarm, SafetyLimits, State, Supervisor
 from control.sample import SampleRing
 from control.sequencer import Phase, Sequencer
@@ -87,6 +88,10 @@ class LoopConfig:
     # the piston must move next (control.friction; docs/control.md §8.4). amplitude_n = 0
     # switches it off.
     friction_comp: FrictionCompConfig = field(default_factory=FrictionCompConfig)
+    # Also only while feeding: the push learned, pass by pass, from the force error met at
+    # each place of the stage's path (the robot's repeatable path error; control.ilc,
+    # docs/control.md §8.5). gain = 0 switches it off.
+    path_learning: PathLearningConfig = field(default_factory=PathLearningConfig)
     # Approach force -> target after contact, and every setpoint change while regulating,
     # along a smoothstep of this duration (2 s: first-contact overshoot, docs/control.md §8.4).
     ramp_s: float = 2.0
@@ -118,6 +123,7 @@ class ControlLoop:
         self.controller = FuzzyPID(self.gains, self.allocator.force_range())
         self._feeding = False  # the controller runs the feed gains (preset × feed_gain_scale)
         self.friction_comp = DriftFrictionCompensator(self.config.friction_comp)
+        self.path_learner = PathLearner(self.config.path_learning, self.config.period_s)
         self.sequencer = Sequencer(cell.robot, self.events)
         self.stats = LatencyStats()
         self._commands: queue.SimpleQueue[Any] = queue.SimpleQueue()
@@ -241,6 +247,7 @@ class ControlLoop:
         cfg = self.config
         sup = self.supervisor
         dt = cfg.period_s
+        self._cycle_pose = None
         self._apply_commands()
         prev_state = sup.state
         if self._watchdog_late:
@@ -318,10 +325,18 @@ class ControlLoop:
                        and self.sequencer.phase is Phase.FEEDING)
             # Updated every cycle so its rate filter is warm when feeding starts.
             fc = self.friction_comp.update(force, dt)
+            learner = self.path_learner
+            progress = -1.0  # not feeding, or learning off
+            if feeding and learner.active:
+                seqr = self.sequencer
+                progress = self._pose().progress
+                if not self._feeding:
+                    learner.start_feeding((seqr.run_id, seqr.stage_idx), seqr.cycle_idx)
+                fc += learner.feedforward(progress)
             if feeding is not self._feeding:
                 self._feeding = feeding
                 self.controller.set_gains(self._feed_gains() if feeding else self.gains)
-                # Bumpless: the integral takes over the term being switched on or off.
+                # Bumpless: the integral takes over the terms being switched on or off.
                 self.controller.pid.shift_integral(-fc if feeding else self._fc_applied)
             self._fc_applied = fc if feeding else 0.0
             ff += self._fc_applied
@@ -342,6 +357,8 @@ class ControlLoop:
                     self._sliding = False
             out = self.controller.update(self._target, force, dt, feedforward_n=ff,
                                          saturated=sat)
+            if progress >= 0.0:
+                learner.observe(progress, self._target - force)
             u1, u2, u = out.u1_n, out.u2_n, out.u_n
             alloc = self.allocator.allocate(u)
             saturated = alloc.saturated
@@ -350,7 +367,9 @@ class ControlLoop:
                 pd, pf = self.hysteresis.apply(alloc.p_rodless_mpa, alloc.p_rod_mpa)
                 alloc = alloc._replace(p_rodless_mpa=pd, p_rod_mpa=pf)
             if st is State.REGULATING and self._state_t >= cfg.ramp_s:
-                self._bias_n = self.controller.pid.last_i
+                # With the feeding terms handed back to the integral, as the switch-off does:
+                # the integral alone is offset by them (bumpless switch-on).
+                self._bias_n = self.controller.pid.last_i + self._fc_applied
             self._raise(*sup.check_saturation(saturated and st is State.REGULATING, dt))
             # In contact only: out of contact it is CONTACT_LOST, a warning (the piston
             # extends until it finds the part again).
@@ -399,8 +418,15 @@ class ControlLoop:
         if self.on_cycle is not None:
             self.on_cycle(self)
 
+    def _pose(self) -> Any:
+        """The robot's pose, asked once per cycle (the path learning and the sample use it)."""
+        if self._cycle_pose is None:
+            self._cycle_pose = self.cell.robot.pose()
+        return self._cycle_pose
+
+    _cycle_pose: Any = None
     _sat_dir = 0
-    _fc_applied = 0.0  # friction compensation in this cycle's command [N]
+    _fc_applied = 0.0  # friction compensation + learned push in this cycle's command [N]
     _last_warnings = Alarm.NONE
 
     def _finish_cycle(self, t: float, lateness: float, wake: float, prev_state: State,
@@ -678,12 +704,16 @@ class ControlLoop:
             elif k in names:
                 if k == "friction_comp" and not isinstance(v, FrictionCompConfig):
                     raise ValueError(f"friction_comp must be a FrictionCompConfig, got {v!r}")
+                if k == "path_learning" and not isinstance(v, PathLearningConfig):
+                    raise ValueError(f"path_learning must be a PathLearningConfig, got {v!r}")
                 setattr(cfg, k, v)
                 if k in ("tool_weight_n", "moving_mass_kg", "gravity_compensation",
                          "allocation"):
                     self._bias_n = None  # the learned integral no longer applies
                 if k == "friction_comp":
                     self.friction_comp = DriftFrictionCompensator(v)
+                if k == "path_learning":
+                    self.path_learner = PathLearner(v, cfg.period_s)
                 if k == "allocation":
                     self.allocator = Allocator(v)
                     self.hysteresis = HysteresisCompensator(v)
@@ -700,7 +730,7 @@ class ControlLoop:
                  v_rodless: float, v_rod: float, roll: float, pitch: float, yaw: float,
                  in_contact: bool, saturated: bool) -> None:
         seqr = self.sequencer
-        pose = self.cell.robot.pose()
+        pose = self._pose()
         stage = seqr.stage_idx + 1 if seqr.active else 0
         cycle = seqr.cycle_idx + 1 if seqr.active else 0
         setpoint = seqr.stage.force_n if seqr.active else self.config.setpoint_n

@@ -41,6 +41,7 @@ class SimulateOptions:
     controller: str = "fuzzy-pid"  # or "pid"
     gravity_compensation: bool = True
     friction_compensation: bool = True  # control.friction, while the robot feeds
+    path_learning: bool = True  # control.ilc, while the robot feeds
     period_ms: float = 30.0
     preset: str = "tuned"
     max_sim_s: float = 4 * 3600.0
@@ -75,6 +76,8 @@ def build_loop(opts: SimulateOptions, stages: tuple[StageSpec, ...] | None = Non
                      gravity_compensation=opts.gravity_compensation)
     if not opts.friction_compensation:
         cfg.friction_comp = replace(cfg.friction_comp, amplitude_n=0.0)
+    if not opts.path_learning:
+        cfg.path_learning = replace(cfg.path_learning, gain=0.0)
     return ControlLoop(cell, cfg, ring=SampleRing(8192), gains=gains)
 
 

@@ -21,6 +21,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                            controller=args.controller,
                            gravity_compensation=not args.no_gravity_compensation,
                            friction_compensation=not args.no_friction_compensation,
+                           path_learning=not args.no_path_learning,
                            period_ms=args.period_ms, preset=args.preset)
     try:
         validate(opts)
@@ -146,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-gravity-compensation", action="store_true")
     s.add_argument("--no-friction-compensation", action="store_true",
                    help="switch off the drift friction compensation (control.friction)")
+    s.add_argument("--no-path-learning", action="store_true",
+                   help="switch off the learned path feed-forward (control.ilc)")
     s.add_argument("--period-ms", type=float, default=30.0)
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.set_defaults(func=_cmd_simulate)
