@@ -19,7 +19,7 @@ gravity compensation off by the uncompensated tool weight, which the loop cannot
 ``meas`` block repeats the tuned runs on the measured force, i.e. what ``polishcell
 simulate`` prints. Then a setpoint step 2.5 -> 3.0 N while regulating on a still part (robot
 held over the flat crown): 10-90 % rise time, overshoot, 2 % settling time of the true
-contact force, with the loop's own 1 s setpoint ramp (what an operator gets) and as a raw
+contact force, with the loop's own 2 s setpoint ramp (what an operator gets) and as a raw
 step (ramp off). Figures only, no assertions (tests/test_control_accuracy.py asserts).
 
     .venv/bin/python bench/bench_control.py                 # stage 1, 4 cycles per run
@@ -98,12 +98,14 @@ def step_test(seed: int = 0, mass: float = 1.0, f0: float = 2.5, f1: float = 3.0
 
 
 def hot_path_cost(n: int = 50000) -> tuple[float, float]:
-    """p50 and p99 [µs] of one cycle's controller + friction compensation + allocation +
-    hysteresis compensation + supervisor checks (the loop's own arithmetic, without the DAQ
-    and the simulator)."""
+    """p50 and p99 [µs] of one cycle's controller + friction compensation + path learning
+    (feed-forward and update, a learned table in place) + allocation + hysteresis
+    compensation + supervisor checks (the loop's own arithmetic, without the DAQ and the
+    simulator)."""
     from control.allocation import ROD_MODULATED, Allocator, HysteresisCompensator
     from control.friction import DriftFrictionCompensator
     from control.fuzzy_pid import PRESETS, FuzzyPID
+    from control.ilc import PathLearner
     from control.safety import Supervisor
 
     ctl = FuzzyPID(PRESETS["tuned"])
@@ -113,6 +115,11 @@ def hot_path_cost(n: int = 50000) -> tuple[float, float]:
     fc = DriftFrictionCompensator()
     rng = np.random.default_rng(0)
     noise = rng.normal(0.0, 0.025, n)
+    learner = PathLearner()
+    learner.start_feeding(1, 0)
+    for k in range(n):  # one pass learned, so the feed-forward reads a real table
+        learner.observe(k / n, noise[k])
+    learner.start_feeding(1, 1)
     times = np.empty(n)
     clock = time.perf_counter
     for k in range(n):
@@ -120,7 +127,10 @@ def hot_path_cost(n: int = 50000) -> tuple[float, float]:
         t0 = clock()
         sup.check_inputs((0.1, 0.2, 0.3 + noise[k]), 0.1, 0.2, f, 0.01, 0.02, 0.0)
         sup.check_force(f)
-        out = ctl.update(2.5, f, 0.03, feedforward_n=-10.7 + fc.update(f, 0.03))
+        p = k / n
+        push = fc.update(f, 0.03) + learner.feedforward(p)
+        out = ctl.update(2.5, f, 0.03, feedforward_n=-10.7 + push)
+        learner.observe(p, 2.5 - f)
         a = al.allocate(out.u_n)
         hc.apply(a.p_rodless_mpa, a.p_rod_mpa)
         sup.check_saturation(a.saturated, 0.03)
@@ -198,7 +208,8 @@ def main() -> None:
     _summary(rows, "meas")
     tuned = [r for r in rows if r["config"] == "tuned"]
     p50, p99 = hot_path_cost()
-    print("\ncontroller + friction compensation + allocation + hysteresis compensation + "
+    print("\ncontroller + friction compensation + path learning + allocation + hysteresis "
+          "compensation + "
           f"supervisor checks, one cycle: p50 {p50:.1f} µs, p99 {p99:.1f} µs "
           "(50 000 cycles, this process)")
     if tuned:

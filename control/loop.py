@@ -367,9 +367,7 @@ class ControlLoop:
                 pd, pf = self.hysteresis.apply(alloc.p_rodless_mpa, alloc.p_rod_mpa)
                 alloc = alloc._replace(p_rodless_mpa=pd, p_rod_mpa=pf)
             if st is State.REGULATING and self._state_t >= cfg.ramp_s:
-                # With the feeding terms handed back to the integral, as the switch-off does:
-                # the integral alone is offset by them (bumpless switch-on).
-                self._bias_n = self.controller.pid.last_i + self._fc_applied
+                self._bias_n = self.controller.pid.last_i
             self._raise(*sup.check_saturation(saturated and st is State.REGULATING, dt))
             # In contact only: out of contact it is CONTACT_LOST, a warning (the piston
             # extends until it finds the part again).

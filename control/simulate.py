@@ -122,8 +122,10 @@ def run(opts: SimulateOptions) -> dict[str, Any]:
     sim_s = loop.cell.clock.now() - sim_t0
     rows = np.concatenate(chunks) if chunks else np.zeros(0)
     flags = np.array(feeding[: len(rows)], dtype=bool)
+    numbers = (opts.stage,) if opts.stage is not None else tuple(range(1, len(stages) + 1))
     return summarize(rows, flags, loop, wall, sim_s, dropped,
-                     true_force=np.array(true_fn[: len(rows)], dtype=float))
+                     true_force=np.array(true_fn[: len(rows)], dtype=float),
+                     stage_numbers=numbers)
 
 
 def accuracy(err: np.ndarray) -> dict[str, float | None]:
@@ -138,7 +140,8 @@ def accuracy(err: np.ndarray) -> dict[str, float | None]:
 
 def summarize(rows: np.ndarray, feeding: np.ndarray, loop: ControlLoop, wall_s: float,
               sim_s: float, dropped: int,
-              true_force: np.ndarray | None = None) -> dict[str, Any]:
+              true_force: np.ndarray | None = None,
+              stage_numbers: tuple[int, ...] | None = None) -> dict[str, Any]:
     reg = rows["state"] == int(State.REGULATING)
     contact = reg & (rows["in_contact"] == 1)
     steady = contact & feeding & (np.abs(rows["target_n"] - rows["setpoint_n"]) < 1e-9)
@@ -170,6 +173,8 @@ def summarize(rows: np.ndarray, feeding: np.ndarray, loop: ControlLoop, wall_s: 
         "realtime_factor": _f(sim_s / wall_s) if wall_s > 0 else None,
         "dropped_samples": int(dropped),
         "true_force": true_block,
+        "passes": _per_pass(rows, steady, true_force if true_block is not None else None,
+                            stage_numbers),
         "loop": {
             "period_ms": loop.config.period_s * 1000.0,
             "cycles": stats.cycles,
@@ -179,6 +184,23 @@ def summarize(rows: np.ndarray, feeding: np.ndarray, loop: ControlLoop, wall_s: 
             "compute_max_us": stats.compute_max_s * 1e6,
         },
     }
+
+
+def _per_pass(rows: np.ndarray, steady: np.ndarray, true_force: np.ndarray | None,
+              stage_numbers: tuple[int, ...] | None) -> list[dict[str, Any]]:
+    """Accuracy of each cycle over the part (the recipe's stage number, cycle): how the path
+    learning (control.ilc) improves from one pass to the next."""
+    out: list[dict[str, Any]] = []
+    keys = np.stack([rows["stage"], rows["cycle"]], axis=1)[steady]
+    for stage, cycle in sorted({(int(a), int(b)) for a, b in keys}):
+        m = steady & (rows["stage"] == stage) & (rows["cycle"] == cycle)
+        number = stage_numbers[stage - 1] if stage_numbers else stage
+        block: dict[str, Any] = {"stage": number, "cycle": cycle, "steady_samples": int(m.sum())}
+        block.update(accuracy(rows["setpoint_n"][m] - rows["force_n"][m]))
+        if true_force is not None:
+            block["true_force"] = accuracy(rows["setpoint_n"][m] - true_force[m])
+        out.append(block)
+    return out
 
 
 def first_contact_overshoot(rows: np.ndarray, force: np.ndarray | None = None) -> float:

@@ -49,6 +49,9 @@ def _print_summary(r: dict) -> None:
     print(f"within +-0.5 N: {fmt(r['within_0_5n'], '.2%')}, "
           f"within +-0.2 N: {fmt(r['within_0_2n'], '.2%')}")
     print(f"first-contact overshoot {r['first_contact_overshoot_n']:.3f} N")
+    if len(r["passes"]) > 1:
+        print("within +-0.2 N per cycle: " + ", ".join(
+            f"{b['stage']}.{b['cycle']} {fmt(b['within_0_2n'], '.1%')}" for b in r["passes"]))
     lp = r["loop"]
     print(f"loop: {lp['cycles']} cycles at {lp['period_ms']:.0f} ms, compute p99 "
           f"{lp['compute_p99_us']:.0f} us, missed {lp['missed_periods']}")

@@ -76,3 +76,20 @@ def test_without_friction_compensation_the_force_is_worse(tuned: dict[str, Any])
 @pytest.mark.parametrize(("seed", "mass"), [(3, 0.5), (4, 1.5), (1, 1.5)])
 def test_other_seeds_and_tool_masses_meet_the_targets(seed: int, mass: float) -> None:
     _assert_targets(_stage1(seed=seed, tool_mass_kg=mass), f"seed {seed}, {mass} kg")
+
+
+@pytest.mark.slow
+def test_path_learning_improves_the_later_cycles_on_a_hard_path() -> None:
+    """Seed 5 draws the fastest path errors (docs/control.md §8.4/8.5). Over three cycles
+    the path learning makes the later cycles better than the same cycles without it, and
+    the first (nothing learned yet) identical. Measured (true force, ±0.2 N, cycles 1/2/3):
+    with 90.0/91.9/93.6 %, without 90.0/90.8/90.9 % (1.5 kg)."""
+    on = _stage1(seed=5, tool_mass_kg=1.5, cycles=3)
+    off = _stage1(seed=5, tool_mass_kg=1.5, cycles=3, path_learning=False)
+    assert on["run_status"] == off["run_status"] == "completed"
+    p_on = [b["true_force"]["within_0_2n"] for b in on["passes"]]
+    p_off = [b["true_force"]["within_0_2n"] for b in off["passes"]]
+    assert p_on[0] == pytest.approx(p_off[0], abs=1e-12)
+    # Wide margins: stick-slip is chaotic, so a different numpy can move these by tenths.
+    assert p_on[1] > p_off[1] and p_on[2] >= p_off[2] + 0.015
+    assert on["true_force"]["rms_error_n"] < off["true_force"]["rms_error_n"]

@@ -144,6 +144,10 @@ def test_simulate_json_has_the_documented_fields():
     assert r["contact_samples"] > 0.8 * r["samples"]
     assert 0 <= r["within_0_2n"] <= r["within_0_5n"] <= 1
     assert r["rms_error_n"] >= r["mean_abs_error_n"] * 0.99
+    # One block per cycle over the part (stage 4 has two), adding up to the steady total.
+    assert [(b["stage"], b["cycle"]) for b in r["passes"]] == [(4, 1), (4, 2)]
+    assert sum(b["steady_samples"] for b in r["passes"]) == r["steady_samples"]
+    assert all(0 <= b["within_0_2n"] <= b["within_0_5n"] <= 1 for b in r["passes"])
 
 
 @pytest.mark.parametrize(("args", "needle"), [
