@@ -6,11 +6,12 @@ with the force target at the setpoint (control.simulate). The issue's targets, o
 loop's measured force (what ``polishcell simulate`` reports, as in the issue): every steady
 sample within ±0.5 N of 2.5 N, at least 95 % within ±0.2 N, RMS error ≤ 0.15 N, first-contact
 overshoot ≤ 0.5 N. The simulator's true contact force (what the part feels) is held to the
-same. Seeds 0-4 meet them at 0.5-1.5 kg, with seed 2 at 0.5 kg the closest (94.8-95.3 %
-within ±0.2 N depending on the number of cycles); seeds 5 and 6 do not (88-94 %,
-docs/control.md §8.4), which is why they are not asserted. Without gravity compensation
-the true force must be clearly worse; without the drift friction compensation
-(control.friction) measurably worse.
+same. Over 4 cycles, seeds 0-4 and 7-9 meet ±0.2 N at 0.5-1.5 kg (seed 2 at 0.5 kg the
+closest, 95.2 %); seed 5 (89.5-92.4 %) and seed 6 at 0.5 kg (94.5 %) do not, and five runs
+at 0.5 kg miss 100 % within ±0.5 N by a few samples in 36 000 (docs/control.md §8.5), which
+is why they are not asserted. Without gravity compensation the true force must be clearly
+worse; without the drift friction compensation (control.friction) measurably worse; without
+the path learning (control.ilc) the later cycles over the part worse.
 """
 
 from __future__ import annotations
