@@ -41,16 +41,10 @@ import orjson
 import websockets
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from server_proc import ServerProcess
+from server_proc import ServerProcess, quick_recipe
 
 # One pass of ~10 s: runs end and start again all through the soak.
-SOAK_RECIPE = {
-    "name": "soak pass",
-    "part_type": "curved plexiglass 250 x 200 x 20 mm",
-    "stages": [{"abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"},
-                "cycles": 1, "feed_mm_min": 20000, "spindle_rpm": 2000, "force_n": 2.5,
-                "force_tolerance_n": 0.5, "tilt_deg": 5, "path_interval_mm": 100}],
-}
+SOAK_RECIPE = quick_recipe("soak pass")
 CLOSE_TOO_SLOW = 4008
 REST_WORKERS = 10  # concurrent MES connections sharing the request rate
 

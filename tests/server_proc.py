@@ -26,6 +26,26 @@ ADMIN_USER = "test-admin"
 ADMIN_PASSWORD = "test-admin-password-" + uuid.uuid4().hex[:8]
 
 
+def quick_stage(**changes: Any) -> dict[str, Any]:
+    """A stage of the paper's stage-1 kind that runs in seconds: one cycle at 20 000 mm/min
+    over a 100 mm raster (~10 s with approach and retract). ``changes`` replace fields."""
+    stage: dict[str, Any] = {
+        "abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"}, "cycles": 1,
+        "feed_mm_min": 20000, "spindle_rpm": 2000, "force_n": 2.5, "force_tolerance_n": 0.5,
+        "tilt_deg": 5, "path_interval_mm": 100}
+    stage.update(changes)
+    return stage
+
+
+def quick_recipe(name: str, description: str | None = None, **stage: Any) -> dict[str, Any]:
+    """A one-stage recipe body for ``POST /api/v1/recipes`` built on ``quick_stage``."""
+    body: dict[str, Any] = {"name": name, "part_type": "curved plexiglass 250 x 200 x 20 mm",
+                            "stages": [quick_stage(**stage)]}
+    if description is not None:
+        body["description"] = description
+    return body
+
+
 def eventually(fn: Any, timeout: float, what: str, every_s: float = 0.1) -> Any:
     """Poll ``fn`` until it returns something truthy. Loop events reach the database through
     the event sink a little after the live status shows them (tenths of a second, more on a

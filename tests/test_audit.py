@@ -14,7 +14,7 @@ from datetime import UTC, datetime, timedelta
 
 import httpx
 import pytest
-from server_proc import ServerProcess, eventually
+from server_proc import ServerProcess, eventually, quick_recipe
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError
 
@@ -23,13 +23,7 @@ from server.db.session import Database
 
 pytestmark = pytest.mark.timeout(300)
 
-RECIPE = {
-    "name": "audit test recipe",
-    "part_type": "curved plexiglass 250 x 200 x 20 mm",
-    "stages": [{"abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"},
-                "cycles": 1, "feed_mm_min": 20000, "spindle_rpm": 2000, "force_n": 2.5,
-                "force_tolerance_n": 0.5, "tilt_deg": 5, "path_interval_mm": 100}],
-}
+RECIPE = quick_recipe("audit test recipe")
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ from typing import Any
 import httpx
 import pytest
 import viser
-from server_proc import ServerProcess, free_port
+from server_proc import ServerProcess, free_port, quick_stage
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
@@ -108,9 +108,7 @@ WS_RULES: dict[str, str] = {
     "/viewer/": "viewer",
 }
 
-SHORT_STAGE = {"abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"},
-               "cycles": 1, "feed_mm_min": 20000, "spindle_rpm": 2000, "force_n": 2.5,
-               "force_tolerance_n": 0.5, "tilt_deg": 5, "path_interval_mm": 100}
+SHORT_STAGE = quick_stage()
 
 
 @dataclass

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import pytest
 from control_helpers import make_loop
-from server_proc import ServerProcess, eventually
+from server_proc import ServerProcess, eventually, quick_recipe
 
 from control import commands as C
 from control.allocation import AllocationConfig, Allocator
@@ -38,13 +38,7 @@ from control.safety import Alarm, State
 from control.sequencer import Phase
 
 # One stage, two cycles of ~12 s: long enough to inject while feeding, short to reach.
-FAULT_RECIPE = {
-    "name": "fault drill",
-    "part_type": "curved plexiglass 250 x 200 x 20 mm",
-    "stages": [{"abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"},
-                "cycles": 2, "feed_mm_min": 6000, "spindle_rpm": 2000, "force_n": 2.5,
-                "force_tolerance_n": 0.5, "tilt_deg": 5, "path_interval_mm": 50}],
-}
+FAULT_RECIPE = quick_recipe("fault drill", cycles=2, feed_mm_min=6000, path_interval_mm=50)
 
 
 def retract_volts() -> tuple[float, float]:

@@ -25,7 +25,7 @@ from typing import Any
 import httpx
 import pytest
 from pg import PgServer
-from server_proc import ServerProcess
+from server_proc import ServerProcess, quick_recipe
 from sqlalchemy import text
 
 from server.db.session import Database
@@ -34,12 +34,7 @@ pytestmark = pytest.mark.slow
 
 
 def short_recipe(name: str) -> dict[str, Any]:
-    return {"name": name, "part_type": "curved plexiglass 250 x 200 x 20 mm",
-            "description": "one fast sparse pass for tests",
-            "stages": [{"abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"},
-                        "cycles": 1, "feed_mm_min": 20000, "spindle_rpm": 2000,
-                        "force_n": 2.5, "force_tolerance_n": 0.5, "tilt_deg": 5,
-                        "path_interval_mm": 100}]}
+    return quick_recipe(name, description="one fast sparse pass for tests")
 
 
 def wait_run(c: httpx.Client, run_id: int, timeout: float = 180) -> dict[str, Any]:

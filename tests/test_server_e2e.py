@@ -18,16 +18,9 @@ import numpy as np
 import orjson
 import pytest
 import websockets
-from server_proc import ServerProcess, eventually
+from server_proc import ServerProcess, eventually, quick_recipe
 
-SHORT_RECIPE = {
-    "name": "short test recipe",
-    "part_type": "curved plexiglass 250 x 200 x 20 mm",
-    "description": "one fast sparse pass for tests",
-    "stages": [{"abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"},
-                "cycles": 1, "feed_mm_min": 20000, "spindle_rpm": 2000, "force_n": 2.5,
-                "force_tolerance_n": 0.5, "tilt_deg": 5, "path_interval_mm": 100}],
-}
+SHORT_RECIPE = quick_recipe("short test recipe", description="one fast sparse pass for tests")
 
 
 @pytest.fixture
