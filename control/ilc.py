@@ -24,7 +24,8 @@ The table belongs to one stage of one run (the path, force and feed are fixed wi
 it is cleared when a new stage or run begins, folded in when a new cycle of the same stage
 begins, and kept across a hold/resume. Costs in the loop: ``feedforward`` and ``observe``
 are a few scalar operations per cycle; the fold (two short convolutions over the table) runs
-once per cycle of the stage, at the start of feeding (~0.1 ms).
+once per cycle over the part, in the loop cycle where feeding starts (~0.3 ms measured here;
+one loop cycle in ~9000 at the paper's feed).
 """
 
 from __future__ import annotations
