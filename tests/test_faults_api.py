@@ -76,15 +76,27 @@ class Cell:
         return st
 
     def to_idle(self) -> None:
-        """No faults, no run, cell IDLE."""
+        """No faults, no run, cell IDLE.
+
+        A fault drops the valves to the retract state at once, and the piston then hits its
+        inner stop: the tool's inertia reads up to ~100 N on the sensor for a few ms. A reset
+        given before that lands faults the cell again (sensor beyond its range, a reading the
+        loop cannot tell from a broken sensor), so wait for the slam to pass, and reset
+        again if it still came after the reset."""
         assert self.c.delete("/api/v1/sim/faults").status_code == 202
         st = self.status()
-        if st["run"]:
-            self.c.post(f"/api/v1/runs/{st['run']['run_id']}/stop")
-        if st["state"] in ("FAULT", "ESTOP"):
-            time.sleep(0.1)
-            assert self.c.post("/api/v1/control/reset").status_code == 202
-        self.wait(lambda s: s["state"] == "IDLE" and not s["run"], 15, "back to IDLE")
+        for _ in range(3):
+            if st["run"]:
+                self.c.post(f"/api/v1/runs/{st['run']['run_id']}/stop")
+            if st["state"] in ("FAULT", "ESTOP"):
+                time.sleep(1.0)
+                assert self.c.post("/api/v1/control/reset").status_code == 202
+                time.sleep(0.3)
+            st = self.wait(lambda s: s["state"] in ("IDLE", "FAULT", "ESTOP") and not s["run"],
+                           15, "back to IDLE")
+            if st["state"] == "IDLE":
+                return
+        raise AssertionError(f"back to IDLE: still {st['state']} {st['reason']!r}")
 
     def start_feeding(self, tries: int = 3) -> int:
         """Start a run and return its id once the tool regulates and the robot feeds.
