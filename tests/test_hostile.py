@@ -33,7 +33,7 @@ import httpx
 import orjson
 import pytest
 import websockets
-from server_proc import ServerProcess
+from server_proc import ServerProcess, quick_stage
 
 STAGE = {"abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"}, "cycles": 1,
          "feed_mm_min": 1200, "spindle_rpm": 2000, "force_n": 2.5, "force_tolerance_n": 0.5,
@@ -342,8 +342,8 @@ def test_many_connect_disconnect_cycles_leak_no_connection(
 @pytest.fixture(scope="module")
 def a_run(api: httpx.Client) -> int:
     """A short run with samples (for the per-run queries)."""
-    rid = api.post("/api/v1/recipes", json={"name": "hostile short", "stages": [
-        {**STAGE, "feed_mm_min": 20000, "path_interval_mm": 100}]}).json()["id"]
+    rid = api.post("/api/v1/recipes", json={"name": "hostile short",
+                                            "stages": [quick_stage()]}).json()["id"]
     r = api.post("/api/v1/runs", json={"recipe_id": rid, "part_serial": "HOSTILE-1"})
     assert r.status_code == 201, r.text
     run_id = r.json()["id"]

@@ -11,13 +11,12 @@ import uuid
 from typing import Any
 
 import pytest
+from server_proc import quick_stage
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
 
 LOGIN_URL = re.compile(r"/login\.html")
-SHORT_STAGE = {"abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"},
-               "cycles": 1, "feed_mm_min": 20000, "spindle_rpm": 2000, "force_n": 2.5,
-               "force_tolerance_n": 0.5, "tilt_deg": 5, "path_interval_mm": 100}
+SHORT_STAGE = quick_stage()
 
 
 def open_live(page: Any) -> None:
