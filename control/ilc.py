@@ -72,7 +72,6 @@ class PathLearner:
 
     def __init__(self, config: PathLearningConfig | None = None, period_s: float = 0.03) -> None:
         self.config = config or PathLearningConfig()
-        self.period_s = period_s
         n = self.config.bins
         self.table = np.zeros(n)
         self._num = np.zeros(n)  # this pass: Σ w·e per bin
@@ -114,15 +113,17 @@ class PathLearner:
             self._fold()
             self._cycle = cycle
 
+    def _locate(self, progress: float) -> tuple[int, float]:
+        """Bin ``i`` and weight ``w`` of progress (clamped to 0..1) between bins i and i+1."""
+        x = min(max(progress, 0.0), 1.0) * (self.config.bins - 1)
+        i = min(int(x), self.config.bins - 2)
+        return i, x - i
+
     def feedforward(self, progress: float) -> float:
         """Learned push [N] at this place of the path (linear between bins)."""
         if self.passes == 0:
             return 0.0
-        x = min(max(progress, 0.0), 1.0) * (self.config.bins - 1)
-        i = int(x)
-        if i >= self.config.bins - 1:
-            return float(self.table[-1])
-        w = x - i
+        i, w = self._locate(progress)
         t = self.table
         return float(t[i] + w * (t[i + 1] - t[i]))
 
@@ -130,16 +131,12 @@ class PathLearner:
         """This cycle's force error [N] at the robot's progress; credited to where the tool
         was ``lead_s`` ago."""
         pos = self._positions
-        pos.append(min(max(progress, 0.0), 1.0))
+        pos.append(progress)
         if len(pos) <= self._lag or not math.isfinite(error_n):
             return
         c = self.config.error_clip_n
         e = min(max(error_n, -c), c)
-        x = pos[0] * (self.config.bins - 1)
-        i = int(x)
-        w = x - i
-        if i >= self.config.bins - 1:
-            i, w = self.config.bins - 2, 1.0
+        i, w = self._locate(pos[0])
         self._num[i] += (1.0 - w) * e
         self._den[i] += 1.0 - w
         self._num[i + 1] += w * e
