@@ -97,6 +97,12 @@ class LoopConfig:
     ramp_s: float = 2.0
     retract_s: float = 0.8  # time in RETRACT before IDLE
     retract_ramp_s: float = 0.4  # pressures move to the retract state over this time
+    # A reset is refused until the valves have held the retract state this long. A fault
+    # steps them there without the lift-off ramp, and the piston slams onto its inner stop
+    # some 0.2-0.4 s later: the tool's inertia reads up to ~100 N for a few ms, beyond the
+    # sensor's range, which in IDLE would fault the cell again as a broken sensor
+    # (docs/reliability.md, finding 8). An E-STOP from IDLE has nothing to wait for.
+    reset_settle_s: float = 1.0
     preset: str = "tuned"
     allocation: AllocationConfig = field(default_factory=lambda: ROD_MODULATED)
     limits: SafetyLimits = field(default_factory=SafetyLimits)
@@ -248,6 +254,7 @@ class ControlLoop:
         sup = self.supervisor
         dt = cfg.period_s
         self._cycle_pose = None
+        self._cycle_t = t
         self._apply_commands()
         prev_state = sup.state
         if self._watchdog_late:
@@ -408,6 +415,9 @@ class ControlLoop:
             alloc = self.allocator.retract()
         self._last_out = (u1, u2, u)
         self._last_alloc = alloc
+        rest = self.allocator.retract()
+        if alloc.p_rodless_mpa != rest.p_rodless_mpa or alloc.p_rod_mpa != rest.p_rod_mpa:
+            self._pushed_t = t
         compute = time.perf_counter() - wake
         self._publish(t, lateness, compute, fx, fy, fz_raw, force, u1, u2, u, alloc,
                       v_rodless, v_rod, roll, pitch, yaw, in_contact, saturated)
@@ -423,6 +433,8 @@ class ControlLoop:
         return self._cycle_pose
 
     _cycle_pose: Any = None
+    _cycle_t = 0.0  # clock time of the cycle being run
+    _pushed_t = -math.inf  # last cycle whose command was not the retract state
     _sat_dir = 0
     _fc_applied = 0.0  # friction compensation + learned push in this cycle's command [N]
     _last_warnings = Alarm.NONE
@@ -618,7 +630,13 @@ class ControlLoop:
             sup.estop(cmd.reason)
             self._write_safe()  # before anything else in this cycle
         elif isinstance(cmd, C.Reset):
-            why = sup.reset()
+            why = sup.reset_refusal()
+            settled = self._cycle_t - self._pushed_t
+            if not why and settled < cfg.reset_settle_s:
+                why = (f"the tool is still retracting ({settled:.1f} s since the valves went "
+                       f"to the retract state); reset again in "
+                       f"{cfg.reset_settle_s - settled:.1f} s")
+            why = why or sup.reset()
             if why:
                 self._refuse(cmd, why)
             else:

@@ -170,14 +170,21 @@ class Supervisor:
         self.state = State.ESTOP
         self.reason = reason
 
-    def reset(self) -> str | None:
-        """Clear latched faults and go IDLE; returns the refusal reason if a cause persists."""
+    def reset_refusal(self) -> str | None:
+        """Why a reset would be refused now (nothing latched, or a cause persists), or None."""
         if self.state not in (State.FAULT, State.ESTOP):
             return f"nothing to reset in state {self.state.name}"
         present = self.conditions & ~WARNINGS
         if present:
             return "cause still present: " + ", ".join(ALARM_TEXT[a] for a in Alarm
                                                         if a and present & a)
+        return None
+
+    def reset(self) -> str | None:
+        """Clear latched faults and go IDLE; returns the refusal reason if a cause persists."""
+        why = self.reset_refusal()
+        if why:
+            return why
         self.faults = Alarm.NONE
         self.warnings = Alarm.NONE
         self.reason = ""

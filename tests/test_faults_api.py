@@ -78,11 +78,9 @@ class Cell:
     def to_idle(self) -> None:
         """No faults, no run, cell IDLE.
 
-        A fault drops the valves to the retract state at once, and the piston then hits its
-        inner stop: the tool's inertia reads up to ~100 N on the sensor for a few ms. A reset
-        given before that lands faults the cell again (sensor beyond its range, a reading the
-        loop cannot tell from a broken sensor), so wait for the slam to pass, and reset
-        again if it still came after the reset."""
+        The loop refuses a reset within ``reset_settle_s`` (1 s) of a fault's retract (the
+        piston's slam onto its inner stop can read beyond the sensor's range), so wait that
+        long first; reset again if a refusal or a new fault still came."""
         assert self.c.delete("/api/v1/sim/faults").status_code == 202
         st = self.status()
         for _ in range(3):

@@ -68,7 +68,7 @@ def test_reset_refused_while_the_cause_persists_then_accepted():
     refused = [e for e in loop.events.since(0) if e.kind == "command" and "Reset" in e.message]
     assert refused and "not a number" in refused[-1].message
     loop.cell.sim.clear_faults()
-    loop.run_for(max_cycles=2)
+    loop.run_for(loop.config.reset_settle_s)
     loop.submit(C.Reset())
     loop.run_for(max_cycles=2)
     assert loop.state is State.IDLE
@@ -116,9 +116,49 @@ def test_estop_retracts_in_the_same_cycle_and_needs_reset():
     loop.submit(C.Enable())
     loop.run_for(max_cycles=2)
     assert loop.state is State.ESTOP
+    loop.run_for(loop.config.reset_settle_s)
     loop.submit(C.Reset())
     loop.run_for(max_cycles=2)
     assert loop.state is State.IDLE
+
+
+def _reset_refusals(loop) -> list[str]:
+    return [e.data["reason"] for e in loop.events.since(0)
+            if e.kind == "command" and e.data.get("command") == "Reset"
+            and e.data.get("accepted") is False]
+
+
+def test_reset_waits_for_the_retract_to_settle_after_a_fault_in_contact():
+    # A fault steps the valves to the retract state without the lift-off ramp; the piston
+    # slams onto its inner stop 0.2-0.4 s later, and the tool's inertia can read beyond the
+    # sensor's range. A reset accepted before that would fault the cell again as a broken
+    # sensor, so it is refused with the time to wait, and accepted once that has passed.
+    loop = make_loop(seed=8)
+    engage(loop)
+    loop.submit(C.EStop("drill"))
+    loop.run_for(max_cycles=4)
+    loop.submit(C.Reset())
+    loop.run_for(max_cycles=1)
+    assert loop.state is State.ESTOP
+    why = _reset_refusals(loop)
+    assert why and "still retracting" in why[-1] and "reset again in 0." in why[-1], why
+    loop.run_for(loop.config.reset_settle_s)
+    loop.submit(C.Reset())
+    loop.run_for(2.0)
+    assert loop.state is State.IDLE and loop.supervisor.alarms == 0
+    assert len(_reset_refusals(loop)) == 1
+
+
+def test_an_estop_from_idle_resets_at_once():
+    # Nothing moves when the valves were already at the retract state: no wait.
+    loop = make_loop(seed=8)
+    loop.run_for(2.0)
+    loop.submit(C.EStop("drill"))
+    loop.run_for(max_cycles=2)
+    loop.submit(C.Reset())
+    loop.run_for(max_cycles=2)
+    assert loop.state is State.IDLE
+    assert _reset_refusals(loop) == []
 
 
 def test_watchdog_retracts_when_the_loop_stalls():

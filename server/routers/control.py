@@ -104,6 +104,10 @@ def post_estop(request: Request) -> CommandOut:
 @router.post("/control/{action}", response_model=CommandOut, status_code=202,
              dependencies=[Operator])
 def post_control(action: Action, request: Request) -> CommandOut:
+    """Enable (IDLE only), retract, or reset (FAULT/ESTOP only). 202: sent to the loop, which
+    applies it at its next cycle; the loop refuses a reset while a fault's cause persists
+    or within 1 s of the valves going to the retract state (the tool still travels to its
+    stop), as a ``command`` event with ``accepted: false`` and the reason."""
     state = _state(request)
     audit(request, f"control.{action}", {"state_before": state})
     if action == "enable":

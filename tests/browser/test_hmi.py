@@ -153,6 +153,31 @@ def test_estop_puts_cell_in_estop_and_reset_needs_confirmation(page, server, sho
     loop_retry(attempt)
 
 
+def test_a_reset_the_loop_refuses_says_why_on_the_panel(page, server, shot, loop_retry):
+    # The API accepts the reset (202); the loop refuses it at its next cycle because the
+    # force sensor still reads NaN. The operator must see that, not only "sent".
+    def attempt() -> None:
+        server.ensure_idle()
+        open_live(page)
+        r = server.api("POST", "sim/faults", {"kind": "nan", "channel": "force_z", "params": {}})
+        assert r.status_code == 202, r.text
+        try:
+            page.wait_for_selector("[data-testid=state-banner][data-state=FAULT]", timeout=5000)
+            page.evaluate("document.getElementById('toasts').replaceChildren()")
+            page.click("[data-testid=btn-reset]")
+            page.click("[data-testid=modal-confirm]")
+            toast = page.wait_for_selector(
+                "[data-testid=toast].err:has-text('Reset refused')", timeout=5000)
+            assert "not a number" in toast.inner_text(), toast.inner_text()
+            shot(page, "reset-refused")
+            assert server.status()["state"] == "FAULT"
+        finally:
+            server.api("DELETE", "sim/faults")
+        server.ensure_idle()
+
+    loop_retry(attempt)
+
+
 def test_unacknowledged_alarm_bar_until_acknowledged(page, server, shot, loop_retry):
     def attempt() -> None:
         server.ensure_idle()

@@ -364,6 +364,9 @@ const telemetry = new TelemetryClient({
   },
   onEvent(msg) {
     emit('event', msg);
+    // The API accepts a command (202) before the loop applies it; a refusal by the loop
+    // (a reset while the cause persists or the tool still retracts...) comes as an event.
+    if (msg.kind === 'command' && msg.data?.accepted === false) toast(msg.message, 'err', 8000);
     if (msg.kind === 'run' && trackedRun) refreshRunDetail(trackedRun);
   },
   onClose() {
