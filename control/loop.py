@@ -255,8 +255,10 @@ class ControlLoop:
         dt = cfg.period_s
         self._cycle_pose = None
         self._cycle_t = t
-        self._apply_commands()
+        # Before the commands: an E-STOP, reset, enable or retract changes the state too, and
+        # its transition must reach the events (and an E-STOP must end the run).
         prev_state = sup.state
+        self._apply_commands()
         if self._watchdog_late:
             late, self._watchdog_late = self._watchdog_late, 0.0
             self._raise(Alarm.WATCHDOG, f"loop did not run for {late * 1000:.0f} ms; "

@@ -223,3 +223,49 @@ def test_enable_with_no_part_under_the_tool_faults_no_contact():
     assert states.count(State.APPROACH) * loop.config.period_s == pytest.approx(limit, abs=0.1)
     last = loop.ring.latest()
     assert (last["v_rodless"], last["v_rod"]) == pytest.approx(retract_volts(loop))
+
+
+def test_an_estop_during_a_run_ends_the_run_and_a_reset_does_not_restart_it():
+    # Regression: state changes made by a command (E-STOP, reset, enable, retract) were
+    # applied before the cycle noted its starting state, so they emitted no state event,
+    # an E-STOP left the run active, and the reset after it sent the tool back onto the
+    # part by itself (the run's sequencer engaged again from IDLE).
+    from dataclasses import replace
+
+    from control.recipes import PAPER_STAGES
+    from control.sequencer import Phase
+
+    loop = make_loop(seed=2)
+    loop.submit(C.StartRun(7, (replace(PAPER_STAGES[0], cycles=1),)))
+    loop.run_for(until=lambda lp: lp.sequencer.phase is Phase.FEEDING, max_cycles=20000)
+    assert loop.sequencer.active
+    seq = loop.events.last_seq
+    loop.submit(C.EStop("drill"))
+    loop.run_for(max_cycles=2)
+    events = loop.events.since(seq)
+    states = [(e.data["previous"], e.data["state"]) for e in events if e.kind == "state"]
+    assert states == [("REGULATING", "ESTOP")]
+    runs = [e for e in events if e.kind == "run"]
+    assert [(e.data["run_id"], e.data["status"]) for e in runs] == [(7, "stopped")]
+    assert not loop.sequencer.active
+    loop.run_for(loop.config.reset_settle_s)
+    seq = loop.events.last_seq
+    loop.submit(C.Reset())
+    loop.run_for(3.0)
+    assert loop.state is State.IDLE
+    states = [(e.data["previous"], e.data["state"]) for e in loop.events.since(seq)
+              if e.kind == "state"]
+    assert states == [("ESTOP", "IDLE")]
+
+
+def test_enable_and_retract_are_in_the_events():
+    loop = make_loop(seed=2)
+    loop.run_for(1.0)
+    seq = loop.events.last_seq
+    loop.submit(C.Enable())
+    loop.run_for(max_cycles=2)
+    loop.submit(C.Retract())
+    loop.run_for(max_cycles=2)
+    states = [(e.data["previous"], e.data["state"]) for e in loop.events.since(seq)
+              if e.kind == "state"]
+    assert states == [("IDLE", "PRELOAD"), ("PRELOAD", "RETRACT")]
