@@ -88,7 +88,7 @@ class Cell:
                 self.c.post(f"/api/v1/runs/{st['run']['run_id']}/stop")
             if st["state"] in ("FAULT", "ESTOP"):
                 time.sleep(1.0)
-                assert self.c.post("/api/v1/control/reset").status_code == 202
+                assert self.c.post("/api/v1/control/reset").status_code in (202, 409)
                 time.sleep(0.3)
             st = self.wait(lambda s: s["state"] in ("IDLE", "FAULT", "ESTOP") and not s["run"],
                            15, "back to IDLE")
@@ -203,6 +203,53 @@ def test_detected_fault_retracts_alarms_and_faults_the_run(
     assert st["reason"] or st["alarms"]
     _assert_safe_and_reported(cell, run_id, codes)
     cell.to_idle()
+
+
+def test_a_reset_the_loop_refuses_is_a_409_with_its_reason(cell: Cell) -> None:
+    """The API cannot know whether a fault's cause persists or when the valves retracted;
+    the loop does, and the reset waits for its verdict."""
+    cell.start_feeding()
+    cell.inject("nan", "force_z", {})
+    cell.wait(lambda s: s["state"] == "FAULT", 2, "nan detected")
+    time.sleep(1.2)  # past the retract's settling: only the cause can refuse now
+    r = cell.c.post("/api/v1/control/reset")
+    assert r.status_code == 409, r.text
+    assert "Reset refused: cause still present" in r.json()["detail"]
+    assert "not a number" in r.json()["detail"]
+    assert cell.status()["state"] == "FAULT"
+    assert cell.c.delete("/api/v1/sim/faults").status_code == 202
+    time.sleep(0.1)
+    r = cell.c.post("/api/v1/control/reset")
+    assert r.status_code == 202, r.text
+    assert r.json()["applied"] is True and r.json()["state"] == "FAULT"  # state before
+    assert cell.status()["state"] == "IDLE"
+
+
+def test_a_reset_right_after_an_estop_in_contact_waits_for_the_retract(cell: Cell) -> None:
+    # The E-STOP steps the valves to the retract state; the piston reaches its inner stop
+    # 0.2-0.4 s later, and its slam can read beyond the sensor's range. A reset inside the
+    # settling second is refused with the time to wait; after it, the reset goes through.
+    # A loaded machine can delay the second request past that second: then try again.
+    for _ in range(3):
+        cell.start_feeding()
+        t0 = time.monotonic()
+        assert cell.c.post("/api/v1/control/estop").status_code == 202
+        cell.wait(lambda s: s["state"] == "ESTOP", 2, "ESTOP")
+        r = cell.c.post("/api/v1/control/reset")
+        if time.monotonic() - t0 < 0.8:
+            break
+        cell.to_idle()
+    else:
+        raise AssertionError("the reset never came within 0.8 s of the E-STOP")
+    assert r.status_code == 409, r.text
+    detail = r.json()["detail"]
+    assert "the tool is still retracting" in detail and "reset again in" in detail, detail
+    time.sleep(1.1)
+    r = cell.c.post("/api/v1/control/reset")
+    assert r.status_code == 202 and r.json()["applied"] is True, r.text
+    time.sleep(0.5)
+    st = cell.status()
+    assert st["state"] == "IDLE", (st["state"], st["reason"])
 
 
 def test_samples_after_a_nan_fault_are_still_recorded(cell: Cell) -> None:

@@ -116,8 +116,10 @@ def test_setpoint_and_estop_reach_the_loop(server: ServerProcess):
     eventually(lambda: any(a["code"] == "ESTOP" for a in
                            c.get("/api/v1/alarms", params={"state": "active"}).json()["items"]),
                timeout=10, what="ESTOP alarm in /alarms")
-    assert c.post("/api/v1/control/reset").status_code == 202
-    time.sleep(0.3)
+    # An E-STOP from IDLE moved nothing: the reset goes through at once, and the answer
+    # waits for the loop to have applied it.
+    r = c.post("/api/v1/control/reset")
+    assert r.status_code == 202 and r.json()["applied"] is True, r.text
     assert c.get("/api/v1/status").json()["state"] == "IDLE"
 
 

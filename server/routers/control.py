@@ -11,6 +11,7 @@ controller gains for engineers; E-STOP for anyone authenticated (server.auth.dep
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, replace
 from typing import Any, Literal
 
@@ -24,6 +25,8 @@ from server.auth.deps import Engineer, Operator, Viewer, estop_allowed
 from server.status import build_status
 
 router = APIRouter(tags=["control"])
+
+RESET_WAIT_S = 2.0  # the loop applies commands at its next cycle (30 ms)
 
 
 class SetpointIn(BaseModel):
@@ -54,7 +57,8 @@ class ControllerIn(BaseModel):
 class CommandOut(BaseModel):
     accepted: bool
     command: str
-    state: str
+    state: str  # the cell's state when the request came
+    applied: bool = False  # the loop applied it before the answer (reset only)
     detail: str = ""
 
 
@@ -102,12 +106,15 @@ def post_estop(request: Request) -> CommandOut:
 
 
 @router.post("/control/{action}", response_model=CommandOut, status_code=202,
-             dependencies=[Operator])
+             dependencies=[Operator],
+             responses={409: {"description": "the cell's state forbids it, or the loop "
+                                             "refused the reset (the reason)"}})
 def post_control(action: Action, request: Request) -> CommandOut:
-    """Enable (IDLE only), retract, or reset (FAULT/ESTOP only). 202: sent to the loop, which
-    applies it at its next cycle; the loop refuses a reset while a fault's cause persists
-    or within 1 s of the valves going to the retract state (the tool still travels to its
-    stop), as a ``command`` event with ``accepted: false`` and the reason."""
+    """Enable (IDLE only), retract, or reset (FAULT/ESTOP only), applied at the loop's next
+    cycle. A reset waits for the loop's verdict (≤ 2 s): 409 with its reason when the
+    loop refuses it, i.e. while a fault's cause persists or within 1 s of the valves
+    going to the retract state (the tool still travels to its stop); ``applied`` says
+    whether the alarms were cleared before the answer."""
     state = _state(request)
     audit(request, f"control.{action}", {"state_before": state})
     if action == "enable":
@@ -119,9 +126,31 @@ def post_control(action: Action, request: Request) -> CommandOut:
     else:
         if state not in ("FAULT", "ESTOP"):
             raise HTTPException(409, detail=f"reset clears FAULT or ESTOP; the cell is {state}")
-        cmd = C.Reset()
+        return _reset(request, state)
     _host(request).submit(cmd)
     return CommandOut(accepted=True, command=action, state=state)
+
+
+def _reset(request: Request, state: str) -> CommandOut:
+    """Submit a reset and wait for the loop: alarms cleared, or the refusal with its reason
+    (the loop knows what the server cannot: whether the cause persists, when it retracted)."""
+    host = _host(request)
+    events = host.events
+    seq = events.last_seq
+    host.submit(C.Reset())
+    deadline = time.monotonic() + RESET_WAIT_S
+    while time.monotonic() < deadline:
+        for ev in events.since(seq):
+            seq = ev.seq
+            if ev.kind == "alarm_cleared" and ev.data.get("code") == "ALL":
+                return CommandOut(accepted=True, command="reset", state=state, applied=True,
+                                  detail="alarms reset; the cell is IDLE")
+            if ev.kind == "command" and ev.data.get("command") == "Reset" \
+                    and ev.data.get("accepted") is False:
+                raise HTTPException(409, detail=ev.message)
+        time.sleep(0.01)
+    return CommandOut(accepted=True, command="reset", state=state,
+                      detail="sent; the loop has not answered yet")
 
 
 def _gains_dict(g: Any) -> dict[str, Any]:

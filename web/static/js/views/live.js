@@ -246,11 +246,14 @@ export function mount(root, params, ctx) {
 
   // ---------------------------------------------------------------- actions
   async function command(action) {
+    const name = `${action[0].toUpperCase()}${action.slice(1)}`;
     try {
-      await post(`control/${action}`);
-      toast(`${action[0].toUpperCase()}${action.slice(1)} accepted`, 'ok', 2500);
+      const res = await post(`control/${action}`);
+      toast(res?.detail ? `${name}: ${res.detail}` : `${name} accepted`, 'ok', 2500);
     } catch (err) {
-      toast(`${action}: ${err.message}`, 'err', 6000);
+      // A reset the loop refused comes as a 409 *and* as a refusal event with the same
+      // text (app.js shows those for every panel); the same text makes it one message.
+      toast(err.status === 409 ? err.message : `${action}: ${err.message}`, 'err', 8000);
     }
     pollNow();
   }
