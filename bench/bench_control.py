@@ -25,6 +25,7 @@ step (ramp off). Figures only, no assertions (tests/test_control_accuracy.py ass
     .venv/bin/python bench/bench_control.py                 # stage 1, 4 cycles per run
     .venv/bin/python bench/bench_control.py --cycles 1      # one raster cycle per run (~4x faster)
     .venv/bin/python bench/bench_control.py --seeds 0 1 --masses 1.0 --configs tuned no-gc
+    .venv/bin/python bench/bench_control.py --seeds 5 6 --configs tuned --feed-mm-min 900
 
 Unpaced, two worker processes (this machine has two cores).
 """
@@ -56,10 +57,10 @@ METRICS = ("within_0_5n", "within_0_2n", "rms_error_n", "max_abs_error_n",
            "first_contact_overshoot_n")
 
 
-def _accuracy_job(job: tuple[str, int, float, int]) -> dict[str, Any]:
-    name, seed, mass, cycles = job
+def _accuracy_job(job: tuple[str, int, float, int, float | None]) -> dict[str, Any]:
+    name, seed, mass, cycles, feed = job
     opts = SimulateOptions(seed=seed, tool_mass_kg=mass, stage=1, cycles=cycles,
-                           **CONFIGS[name])
+                           feed_mm_min=feed, **CONFIGS[name])
     r = run(opts)
     true = r["true_force"] or {}
     return {"config": name, "seed": seed, "mass": mass, "status": r["run_status"],
@@ -187,17 +188,21 @@ def main() -> None:
     ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     ap.add_argument("--no-step", action="store_true", help="skip the setpoint-step test")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--feed-mm-min", type=float, default=None,
+                    help="stage 1's feed (default the paper's 1200 mm/min)")
     args = ap.parse_args()
 
     t0 = time.perf_counter()
-    jobs = [(c, s, m, args.cycles) for c in args.configs for m in args.masses
-            for s in args.seeds]
+    jobs = [(c, s, m, args.cycles, args.feed_mm_min) for c in args.configs
+            for m in args.masses for s in args.seeds]
     steps = [(0, m, raw) for raw in (False, True) for m in args.masses]
     with Pool(args.workers, maxtasksperchild=4) as pool:
         rows = pool.map(_accuracy_job, jobs, chunksize=1)
         step_rows = [] if args.no_step else pool.map(_step_job, steps, chunksize=1)
 
-    print(f"stage 1, {args.cycles} cycle(s) per run, seeds {args.seeds}, tool masses "
+    feed = args.feed_mm_min or 1200.0
+    print(f"stage 1 at {feed:g} mm/min, {args.cycles} cycle(s) per run, seeds {args.seeds}, "
+          f"tool masses "
           f"{args.masses} kg; steady samples per run: "
           f"{min(r['steady'] for r in rows)}..{max(r['steady'] for r in rows)}")
     print("\n== true contact force (simulator), per run ==")

@@ -46,6 +46,9 @@ class SimulateOptions:
     preset: str = "tuned"
     max_sim_s: float = 4 * 3600.0
     cycles: int | None = None  # override every stage's number of cycles (benchmarks, tests)
+    # Override every stage's feed [mm/min]: a slower feed turns the same path error into a
+    # slower force drift, the main limit of the accuracy (docs/control.md §8.6).
+    feed_mm_min: float | None = None
 
 
 def validate(opts: SimulateOptions) -> None:
@@ -62,6 +65,10 @@ def validate(opts: SimulateOptions) -> None:
         raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {opts.preset!r}")
     if opts.cycles is not None and not (isinstance(opts.cycles, int) and opts.cycles >= 1):
         raise ValueError(f"cycles must be a positive integer, got {opts.cycles!r}")
+    if opts.feed_mm_min is not None and not (math.isfinite(opts.feed_mm_min)
+                                             and 10.0 <= opts.feed_mm_min <= 20000.0):
+        raise ValueError(f"--feed-mm-min must be within 10..20000 mm/min (a recipe's range), "
+                         f"got {opts.feed_mm_min}")
 
 
 def build_loop(opts: SimulateOptions, stages: tuple[StageSpec, ...] | None = None,
@@ -86,6 +93,8 @@ def run(opts: SimulateOptions) -> dict[str, Any]:
     stages = PAPER_STAGES if opts.stage is None else (PAPER_STAGES[opts.stage - 1],)
     if opts.cycles is not None:
         stages = tuple(replace(st, cycles=opts.cycles) for st in stages)
+    if opts.feed_mm_min is not None:
+        stages = tuple(replace(st, feed_mm_min=opts.feed_mm_min) for st in stages)
     loop = build_loop(opts)
     reader = loop.ring.reader()
     chunks: list[np.ndarray] = []

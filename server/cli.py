@@ -22,7 +22,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                            gravity_compensation=not args.no_gravity_compensation,
                            friction_compensation=not args.no_friction_compensation,
                            path_learning=not args.no_path_learning,
-                           period_ms=args.period_ms, preset=args.preset)
+                           period_ms=args.period_ms, preset=args.preset,
+                           feed_mm_min=args.feed_mm_min)
     try:
         validate(opts)
     except ValueError as exc:
@@ -153,6 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-path-learning", action="store_true",
                    help="switch off the learned path feed-forward (control.ilc)")
     s.add_argument("--period-ms", type=float, default=30.0)
+    s.add_argument("--feed-mm-min", type=float, default=None,
+                   help="feed of every stage in mm/min (default: the recipe's, 1200)")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.set_defaults(func=_cmd_simulate)
 

@@ -9,9 +9,11 @@ overshoot ≤ 0.5 N. The simulator's true contact force (what the part feels) is
 same. Over 4 cycles, seeds 0-4 and 7-9 meet ±0.2 N at 0.5-1.5 kg (seed 2 at 0.5 kg the
 closest, 95.2 %); seed 5 (89.5-92.4 %) and seed 6 at 0.5 kg (94.5 %) do not, and five runs
 at 0.5 kg miss 100 % within ±0.5 N by a few samples in 36 000 (docs/control.md §8.5), which
-is why they are not asserted. Without gravity compensation the true force must be clearly
-worse; without the drift friction compensation (control.friction) measurably worse; without
-the path learning (control.ilc) the later cycles over the part worse.
+is why they are not asserted; at half the feed seed 5 meets them (asserted, marked slow:
+what limits it is the rate of its path error, §8.6). Without gravity compensation the true
+force must be clearly worse; without the drift friction compensation (control.friction)
+measurably worse; without the path learning (control.ilc) the later cycles over the part
+worse.
 """
 
 from __future__ import annotations
@@ -94,3 +96,17 @@ def test_path_learning_improves_the_later_cycles_on_a_hard_path() -> None:
     # Wide margins: stick-slip is chaotic, so a different numpy can move these by tenths.
     assert p_on[1] > p_off[1] and p_on[2] >= p_off[2] + 0.015
     assert on["true_force"]["rms_error_n"] < off["true_force"]["rms_error_n"]
+
+
+@pytest.mark.slow
+def test_the_hardest_path_meets_the_targets_at_half_the_feed() -> None:
+    """What limits seed 5 is how fast its path error changes the pad compression (up to
+    ~1.2 mm/s at the paper's 1200 mm/min, docs/control.md §8.6): at 600 mm/min the same
+    path error drifts the force half as fast, and stage 1 meets ±0.2 N. Measured (one cycle,
+    1 kg, true force): 90.2 % at 1200 mm/min, 97.5 % at 600."""
+    fast = _stage1(seed=5)
+    slow = _stage1(seed=5, feed_mm_min=600.0)
+    assert fast["true_force"]["within_0_2n"] < 0.93
+    _assert_targets(slow, "seed 5, 600 mm/min")
+    # Twice the time over the same raster: the override reached the robot.
+    assert slow["steady_samples"] > 1.8 * fast["steady_samples"]

@@ -155,6 +155,7 @@ def test_simulate_json_has_the_documented_fields():
     (["--tool-mass-kg", "-1"], "--tool-mass-kg"),
     (["--period-ms", "0"], "--period-ms"),
     (["--controller", "bang-bang"], "--controller"),
+    (["--feed-mm-min", "5"], "--feed-mm-min must be within 10..20000"),
     (["--seed", "abc"], "invalid int value"),
 ])
 def test_simulate_bad_options_exit_nonzero_with_one_line(args, needle):
