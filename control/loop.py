@@ -648,6 +648,12 @@ class ControlLoop:
             if not math.isfinite(cmd.force_n) or cmd.force_n <= 0:
                 self._refuse(cmd, f"setpoint must be a positive finite force, got {cmd.force_n}")
                 return
+            if self.sequencer.active:
+                # The stage's force rules while a run is active; keeping the value for after
+                # the run would surprise the next manual enable.
+                self._refuse(cmd, f"run {self.sequencer.run_id} is active: its recipe sets "
+                                  f"the force")
+                return
             old = cfg.setpoint_n
             cfg.setpoint_n = cmd.force_n
             if sup.state is State.REGULATING and self._state_t >= cfg.ramp_s:

@@ -269,3 +269,20 @@ def test_enable_and_retract_are_in_the_events():
     states = [(e.data["previous"], e.data["state"]) for e in loop.events.since(seq)
               if e.kind == "state"]
     assert states == [("IDLE", "PRELOAD"), ("PRELOAD", "RETRACT")]
+
+
+def test_a_setpoint_during_a_run_is_refused_and_not_kept_for_later():
+    from dataclasses import replace
+
+    from control.recipes import PAPER_STAGES
+
+    loop = make_loop(seed=2)
+    loop.submit(C.StartRun(3, (replace(PAPER_STAGES[0], cycles=1),)))
+    loop.run_for(1.0)
+    seq = loop.events.last_seq
+    loop.submit(C.SetSetpoint(4.0))
+    loop.run_for(max_cycles=2)
+    refused = [e for e in loop.events.since(seq) if e.kind == "command"
+               and e.data.get("command") == "SetSetpoint" and e.data.get("accepted") is False]
+    assert refused and "run 3 is active" in refused[0].data["reason"]
+    assert loop.config.setpoint_n == pytest.approx(2.5)

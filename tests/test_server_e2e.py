@@ -49,6 +49,10 @@ def test_short_run_completes_with_samples_and_correct_statistics(server: ServerP
     # A second run while one is active is refused.
     again = c.post("/api/v1/runs", json={"recipe_id": rid, "part_serial": "SN-002"})
     assert again.status_code == 409
+    # So is a setpoint: the recipe's stage sets the force of a run.
+    eventually(lambda: c.get("/api/v1/status").json()["run"], timeout=5, what="run in status")
+    sp = c.put("/api/v1/setpoint", json={"force_n": 3.0})
+    assert sp.status_code == 409 and f"run {run_id} is active" in sp.json()["detail"], sp.text
     run = _wait_run(c, run_id, {"completed", "faulted", "stopped"}, timeout=120)
     assert run["status"] == "completed", run
     time.sleep(1.5)  # the recorder flushes at least every second

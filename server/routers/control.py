@@ -27,6 +27,8 @@ from server.status import build_status
 router = APIRouter(tags=["control"])
 
 RESET_WAIT_S = 2.0  # the loop applies commands at its next cycle (30 ms)
+RUN_SETS_FORCE = ("run {run_id} is active: its recipe sets the force (stage {stage}: "
+                  "{force_n} N); the setpoint is for manual operation")
 
 
 class SetpointIn(BaseModel):
@@ -76,16 +78,25 @@ def get_status(request: Request) -> dict[str, Any]:
     return build_status(request.app.state.cell)
 
 
-@router.put("/setpoint", response_model=CommandOut, status_code=202, dependencies=[Operator])
+@router.put("/setpoint", response_model=CommandOut, status_code=202, dependencies=[Operator],
+            responses={409: {"description": "a run is active: its recipe sets the force"}})
 def put_setpoint(body: SetpointIn, request: Request) -> CommandOut:
+    """The contact force for manual operation (enable without a run). During a run each
+    stage's force comes from the recipe, so a setpoint is refused (409) rather than kept
+    for later without a word; change the recipe, or stop the run."""
     s = request.app.state.settings
-    old = build_status(request.app.state.cell).get("setpoint_n")
+    status = build_status(request.app.state.cell)
+    old = status.get("setpoint_n")
     audit(request, "setpoint", {"old": old, "new": body.force_n})
     if not s.setpoint_min_n <= body.force_n <= s.setpoint_max_n:
         raise HTTPException(422, detail=[{
             "loc": ["body", "force_n"], "type": "value_error",
             "msg": (f"force_n must be within {s.setpoint_min_n} and {s.setpoint_max_n} N "
                     f"(setpoint_min_n/setpoint_max_n), got {body.force_n}")}])
+    if status["run"]:
+        raise HTTPException(409, detail=RUN_SETS_FORCE.format(run_id=status["run"]["run_id"],
+                                                              stage=status["run"]["stage"],
+                                                              force_n=old))
     _host(request).submit(C.SetSetpoint(body.force_n))
     return CommandOut(accepted=True, command="setpoint", state=_state(request),
                       detail=f"setpoint {body.force_n} N at the next cycle")

@@ -274,6 +274,8 @@ def test_run_started_from_page_completes_and_shows_in_history(page, server, shot
         assert page.is_enabled("[data-testid=btn-stop]")
         assert gate_text(page, "start") == f"run {run_id} is active"
         assert gate_text(page, "enable") == "needs IDLE — cell is REGULATING"
+        assert gate_text(page, "setpoint") == f"run {run_id} is active: its recipe sets the force"
+        assert page.is_disabled("[data-testid=setpoint-apply]")
         # While regulating in contact, note which sample the force readout shows.
         shown = []
         for _ in range(6):

@@ -98,6 +98,7 @@ export function gate(action) {
       if (!runActive) return 'no active run';
       return '';
     case 'setpoint':
+      if (runActive) return `run ${runId ?? ''} is active: its recipe sets the force`.replace('  ', ' ');
       return '';
     default:
       return '';
