@@ -672,6 +672,9 @@ class ControlLoop:
             if sup.state is not State.IDLE:
                 self._refuse(cmd, f"enable needs IDLE, cell is {sup.state.name}")
                 return
+            if self.sequencer.active:  # held: resume the run instead
+                self._refuse(cmd, f"run {self.sequencer.run_id} is active; resume or stop it")
+                return
             self._go(State.PRELOAD, "enabled")
         elif isinstance(cmd, C.Retract):
             if self.sequencer.active:

@@ -252,6 +252,18 @@ def test_a_reset_right_after_an_estop_in_contact_waits_for_the_retract(cell: Cel
     assert st["state"] == "IDLE", (st["state"], st["reason"])
 
 
+def test_enable_while_a_run_is_held_is_a_409(cell: Cell) -> None:
+    # The held run's sequencer owns the tool: an enable used to be accepted and retracted
+    # again in the same cycle.
+    run_id = cell.start_feeding()
+    assert cell.c.post(f"/api/v1/runs/{run_id}/hold").status_code == 202
+    cell.wait(lambda s: s["state"] == "IDLE", 5, "held and retracted")
+    r = cell.c.post("/api/v1/control/enable")
+    assert r.status_code == 409 and "resume or stop it" in r.json()["detail"], r.text
+    assert cell.c.post(f"/api/v1/runs/{run_id}/stop").status_code == 202
+    cell.to_idle()
+
+
 def test_samples_after_a_nan_fault_are_still_recorded(cell: Cell) -> None:
     # Regression: a stored NaN used to violate NOT NULL in SQLite, after which the recorder
     # retried that batch for ever and stored nothing of any later run.

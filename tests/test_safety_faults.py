@@ -286,3 +286,26 @@ def test_a_setpoint_during_a_run_is_refused_and_not_kept_for_later():
                and e.data.get("command") == "SetSetpoint" and e.data.get("accepted") is False]
     assert refused and "run 3 is active" in refused[0].data["reason"]
     assert loop.config.setpoint_n == pytest.approx(2.5)
+
+
+def test_enable_while_a_run_is_held_is_refused_and_moves_nothing():
+    # Regression: it was accepted, went to PRELOAD and was retracted again by the held
+    # run's sequencer in the same cycle.
+    from dataclasses import replace
+
+    from control.recipes import PAPER_STAGES
+    from control.sequencer import Phase
+
+    loop = make_loop(seed=2)
+    loop.submit(C.StartRun(4, (replace(PAPER_STAGES[0], cycles=1),)))
+    loop.run_for(until=lambda lp: lp.sequencer.phase is Phase.FEEDING, max_cycles=20000)
+    loop.submit(C.HoldRun())
+    loop.run_for(3.0)
+    assert loop.state is State.IDLE and loop.sequencer.phase is Phase.HELD
+    seq = loop.events.last_seq
+    loop.submit(C.Enable())
+    loop.run_for(1.0)
+    events = loop.events.since(seq)
+    assert [e.kind for e in events] == ["command"], [e.message for e in events]
+    assert "run 4 is active; resume or stop it" in events[0].data["reason"]
+    assert loop.state is State.IDLE

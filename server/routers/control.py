@@ -131,6 +131,9 @@ def post_control(action: Action, request: Request) -> CommandOut:
     if action == "enable":
         if state != "IDLE":
             raise HTTPException(409, detail=f"enable needs the cell IDLE; it is {state}")
+        run = build_status(request.app.state.cell)["run"]
+        if run:  # a held run: the sequencer owns the tool until it is resumed or stopped
+            raise HTTPException(409, detail=f"run {run['run_id']} is active; resume or stop it")
         cmd: Any = C.Enable()
     elif action == "retract":
         cmd = C.Retract()
