@@ -231,7 +231,7 @@ def test_a_reset_right_after_an_estop_in_contact_waits_for_the_retract(cell: Cel
     # settling second is refused with the time to wait; after it, the reset goes through.
     # A loaded machine can delay the second request past that second: then try again.
     for _ in range(3):
-        cell.start_feeding()
+        run_id = cell.start_feeding()
         t0 = time.monotonic()
         assert cell.c.post("/api/v1/control/estop").status_code == 202
         cell.wait(lambda s: s["state"] == "ESTOP", 2, "ESTOP")
@@ -249,7 +249,10 @@ def test_a_reset_right_after_an_estop_in_contact_waits_for_the_retract(cell: Cel
     assert r.status_code == 202 and r.json()["applied"] is True, r.text
     time.sleep(0.5)
     st = cell.status()
-    assert st["state"] == "IDLE", (st["state"], st["reason"])
+    assert st["state"] == "IDLE", (st["state"], st["reason"])  # the run does not go on
+    run = eventually(lambda: (r := cell.run(run_id))["status"] != "running" and r, 5,
+                     "the run ended by the E-STOP")
+    assert run["status"] == "stopped" and "emergency stop" in run["reason"], run
 
 
 def test_enable_while_a_run_is_held_is_a_409(cell: Cell) -> None:
