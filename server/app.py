@@ -35,7 +35,7 @@ from server.db import runs as run_repo
 from server.db.errors import ConflictError, NotFoundError
 from server.db.recipes import seed_default_recipes
 from server.db.session import Database
-from server.eventsink import EventSink
+from server.eventsink import EventSink, replay_event_journals
 from server.hosting import LoopSpec, make_host
 from server.hub import TelemetryHub
 from server.recorder import Recorder, replay_spill_dir
@@ -93,6 +93,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # first, so that the interrupted runs below end at their real last sample.
         spill_dir = settings.data_dir.expanduser().resolve() / "spill"
         replay_spill_dir(db, spill_dir, cell_id=settings.cell_id)
+        replay_event_journals(db, spill_dir, cell_id=settings.cell_id)  # the same for events
         authenticator = Authenticator(db, settings)
         # Backstop for servers not started by ``polishcell serve`` (which checks first).
         check_startup(settings, authenticator.admin_exists())
@@ -109,7 +110,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         recorder = Recorder(db, host.ring.reader(), settings.recorder_flush_s,
                             spill_dir=spill_dir, cell_id=settings.cell_id)
         info = CellInfo(host, settings.period_s)
-        sink = EventSink(db, host, info, settings.cell_id)
+        sink = EventSink(db, host, info, settings.cell_id, journal_dir=spill_dir)
         hub = TelemetryHub(host.ring, host.events, settings.period_s,
                            status=lambda: build_status(info), max_queue=settings.ws_queue_max,
                            max_backlog_s=settings.ws_max_backlog_s)

@@ -7,10 +7,13 @@ writes: state changes and configuration changes as events, alarms into the alarm
 Storage faults (docs/reliability.md): when the database cannot take the batch (locked,
 read-only, full, unreachable: any error that is not about one event's own data) the cursor
 stays and the whole batch is retried on the next pass, so nothing is lost while the loop's
-``EventLog`` holds it (4096 events). Only an event whose own data is refused (an integrity
-or data error, a repository conflict) is dropped, and logged. Every record carries the
-time the *loop* emitted the event, not the time it was stored, so an outage does not shift
-run ends, stage boundaries or alarms to the moment storage came back.
+``EventLog`` holds it (4096 events); and the batch goes to an event journal on disk
+(``server.eventjournal``), so that a crash or power loss during the outage loses nothing
+either: ``replay_event_journals`` stores it at the next start, each event once. Only an
+event whose own data is refused (an integrity or data error, a repository conflict) is
+dropped, and logged. Every record carries the time the *loop* emitted the event, not the
+time it was stored, so an outage does not shift run ends, stage boundaries or alarms to the
+moment storage came back.
 """
 
 from __future__ import annotations
@@ -18,8 +21,11 @@ from __future__ import annotations
 import logging
 import threading
 from datetime import UTC, datetime
+from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
+from sqlalchemy import select
 from sqlalchemy.exc import (
     DataError,
     DBAPIError,
@@ -29,9 +35,12 @@ from sqlalchemy.exc import (
 )
 
 from control.events import Event
+from server import eventjournal
 from server.db import events as ev_repo
 from server.db import runs as run_repo
 from server.db.errors import RepositoryError
+from server.db.models import AlarmRecord
+from server.db.models import Event as EventRow
 from server.db.session import Database, release_traceback
 from server.hosting import ProcessHost, ThreadHost
 from server.status import CellInfo
@@ -39,6 +48,7 @@ from server.status import CellInfo
 log = logging.getLogger("polishcell.events")
 
 RUN_STATUS = {"running", "held", "completed", "stopped", "faulted"}
+_ENDED = ("completed", "stopped", "faulted")
 
 
 def is_storage_error(exc: BaseException) -> bool:
@@ -53,8 +63,9 @@ def is_storage_error(exc: BaseException) -> bool:
 
 class EventSink:
     def __init__(self, db: Database, host: ThreadHost | ProcessHost, info: CellInfo,
-                 cell_id: str, poll_s: float = 0.1) -> None:
+                 cell_id: str, poll_s: float = 0.1, journal_dir: Path | None = None) -> None:
         self.db = db
+        self.journal = eventjournal.EventJournal(journal_dir) if journal_dir else None
         self.host = host
         self.info = info
         self.cell_id = cell_id
@@ -83,40 +94,70 @@ class EventSink:
         pending = self.host.events.since(self.cursor)
         if not pending:
             return
+        run_before = self.current_run  # a failed batch must not leave its run context
         try:
             with self.db.transaction() as s:
                 for ev in pending:
                     self._write(s, ev)
         except Exception as exc:
             release_traceback(exc)  # frees the failed connection now (server.db.session)
+            self.current_run = run_before
             if is_storage_error(exc):  # database unavailable: keep the cursor, retry
                 self.errors += 1
                 if not self.failing:
                     log.warning("could not store %d loop events (will retry): %s",
                                 len(pending), exc)
                 self.failing = True
+                self._journal(pending)
                 return
             # One event is bad (e.g. refers to a run that does not exist): store the others.
-            for ev in pending:
+            for i, ev in enumerate(pending):
+                run_before = self.current_run
                 try:
                     with self.db.transaction() as s:
                         self._write(s, ev)
                 except Exception as exc1:
                     release_traceback(exc1)
+                    self.current_run = run_before
                     self.errors += 1
                     if is_storage_error(exc1):
                         self.failing = True
+                        self._journal(pending[i:])
                         return
                     log.warning("dropping loop event %s (%s): %s", ev.seq, ev.message, exc1)
                 else:
                     self.written += 1
                 self.cursor = ev.seq
+            self._stored()
             return
         if self.failing:
             log.info("storing loop events again (%d written now)", len(pending))
             self.failing = False
         self.cursor = pending[-1].seq
         self.written += len(pending)
+        self._stored()
+
+    def _journal(self, events: list[Event]) -> None:
+        """Put events the database would not take on disk, each with the run the sink files
+        it under (worked out as ``_write`` would, without touching the database)."""
+        if self.journal is None:
+            return
+        run = self.current_run
+        out = []
+        for ev in events:
+            d = ev.data
+            out.append(eventjournal.JournaledEvent(ev, d.get("run_id") or run))
+            rid = int(d.get("run_id") or 0)
+            if ev.kind == "run" and rid and ev.message.endswith("started"):
+                run = rid
+            elif run == rid and ((ev.kind == "run" and d.get("status") in _ENDED)
+                                 or (ev.kind == "command" and d.get("command") == "StartRun")):
+                run = None
+        self.journal.append(out)
+
+    def _stored(self) -> None:
+        if self.journal is not None:
+            self.journal.stored(self.cursor)
 
     def _write(self, s: Any, ev: Event) -> None:
         d = ev.data
@@ -190,3 +231,74 @@ class EventSink:
                                      data=ev.data, run_id=run_id, time=at)
         except RepositoryError as exc:
             log.info("run %s stage %s: %s", run_id, position, exc)
+
+
+# -- replay at start-up ---------------------------------------------------------------------
+
+
+class _Replayer(EventSink):
+    """Writes journaled events as the sink would have, skipping those already stored (a
+    crash can come between a batch's commit and the journal's deletion)."""
+
+    def __init__(self, db: Database, cell_id: str) -> None:  # no host, no thread
+        self.db = db
+        self.cell_id = cell_id
+        self.current_run = None
+        self.info = SimpleNamespace(last_reason="")  # type: ignore[assignment]
+
+    def skip(self, s: Any, ev: Event, run_id: int | None) -> bool:
+        """Already stored, or nothing to store (a run's start: its row came from the API)."""
+        at = datetime.fromtimestamp(ev.wall_time_s, UTC)
+        if ev.kind == "run" and ev.message.endswith("started"):
+            return True
+        if ev.kind == "alarm_raised":
+            q = select(AlarmRecord.id).where(AlarmRecord.cell_id == self.cell_id,
+                                             AlarmRecord.code == ev.data.get("code", "UNKNOWN"),
+                                             AlarmRecord.raised_at == at)
+        elif ev.kind == "alarm_cleared" or (ev.kind == "command"
+                                            and ev.data.get("command") == "StartRun"):
+            return False  # clearing and ending an ended run are no-ops when done twice
+        elif ev.kind in ("run", "stage"):
+            q = select(EventRow.id).where(EventRow.cell_id == self.cell_id,
+                                          EventRow.kind == ev.kind,
+                                          EventRow.run_id == (ev.data.get("run_id") or run_id),
+                                          EventRow.time == at)
+        else:
+            q = select(EventRow.id).where(EventRow.cell_id == self.cell_id,
+                                          EventRow.kind == ev.kind, EventRow.time == at,
+                                          EventRow.message == ev.message)
+        return s.scalar(q.limit(1)) is not None
+
+
+def replay_event_journals(db: Database, directory: str | Path, *, cell_id: str) -> int:
+    """Store the events that a stopped or crashed server journaled during a storage outage
+    (oldest file first, one transaction per event so that a refused one cannot undo the
+    others), then delete the files. Runs at start-up,
+    before interrupted runs are closed, so a run that ended during the outage ends with its
+    real status and time. Returns the number of events written. If the database fails
+    again, the file stays for the next start (logged)."""
+    written = 0
+    rp = _Replayer(db, cell_id)
+    for path in eventjournal.list_journals(Path(directory)):
+        events = list(eventjournal.read_journal(path))
+        n = 0
+        for je in events:
+            try:
+                with db.transaction() as s:
+                    if rp.skip(s, je.event, je.run_id):
+                        continue
+                    rp.current_run = je.run_id
+                    rp._write(s, je.event)
+            except Exception as exc:
+                release_traceback(exc)
+                if is_storage_error(exc):  # storage down again: the file stays for next time
+                    log.error("could not replay the event journal %s: %s", path.name, exc)
+                    return written + n
+                log.warning("journaled event %s (%s) not stored: %s", je.event.seq,
+                            je.event.message, exc)
+                continue
+            n += 1
+        path.unlink()
+        written += n
+        log.info("replayed %d of %d journaled loop events from %s", n, len(events), path.name)
+    return written

@@ -234,3 +234,51 @@ def test_server_killed_during_an_outage_replays_its_spill_at_restart(tmp_path: P
     # The run was closed after the replay: it ends at its last replayed sample.
     ended = datetime.fromisoformat(run["ended_at"].replace("Z", "+00:00")).timestamp()
     assert ended == pytest.approx(rows[-1][1], abs=1e-3)
+
+
+def test_an_estop_during_an_outage_survives_a_crash_of_the_server(tmp_path: Path) -> None:
+    """E-STOP a run while the database is locked, then SIGKILL the server before storage
+    comes back: the next start stores the loop's events from the journal, so the run is
+    `stopped` by the E-STOP (not `aborted` by the crash) and the ESTOP alarm is there."""
+    srv = ServerProcess(tmp_path / "data").start()
+    path = srv.data_dir / "polishcell.db"
+    spill_dir = srv.data_dir / "spill"
+    locker: sqlite3.Connection | None = None
+    try:
+        with srv.client(timeout=30) as c:
+            r = c.post("/api/v1/runs", json={"recipe_id": 1, "part_serial": "SN-ESTOP"})
+            assert r.status_code == 201, r.text
+            run_id = r.json()["id"]
+            deadline = time.monotonic() + 60
+            while c.get("/api/v1/status").json()["state"] != "REGULATING":
+                assert time.monotonic() < deadline
+                time.sleep(0.3)
+            locker = sqlite3.connect(path, isolation_level=None)
+            locker.execute("BEGIN EXCLUSIVE")
+            estop_wall = time.time()
+            assert c.post("/api/v1/control/estop").status_code == 202
+            deadline = time.monotonic() + 20
+            while not list(spill_dir.glob("events-*.jsonl")):
+                assert time.monotonic() < deadline, "no event journal"
+                time.sleep(0.1)
+            time.sleep(0.5)
+        srv.kill()
+    finally:
+        if locker is not None:
+            locker.execute("ROLLBACK")
+            locker.close()
+
+    srv.start()
+    try:
+        assert not list(spill_dir.glob("events-*.jsonl"))
+        with srv.client(timeout=30) as c:
+            run = c.get(f"/api/v1/runs/{run_id}").json()
+            assert run["status"] == "stopped", run
+            assert "emergency stop" in (run["reason"] or ""), run
+            ended = datetime.fromisoformat(run["ended_at"].replace("Z", "+00:00")).timestamp()
+            assert abs(ended - estop_wall) < 1.0  # when it happened, not the restart
+            alarms = c.get("/api/v1/alarms", params={"state": "all", "limit": 100}).json()
+            codes = [a["code"] for a in alarms["items"]]
+            assert codes.count("ESTOP") == 1, codes
+    finally:
+        srv.stop()

@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 import pytest
 from pg import PgServer
-from sqlalchemy import select, text
+from sqlalchemy import func, select, text
 
 from control.sample import SAMPLE_DTYPE, SampleRing, empty_samples
 from server import spill
@@ -925,6 +925,126 @@ def test_event_sink_keeps_events_and_their_times_through_an_outage(db: Database)
     for when in (alarm.raised_at, cfg.time, stage.started_at):
         assert when is not None and abs(when.timestamp() - t_emit) < 0.5
     sink.db.dispose()
+
+
+class _Outage:
+    """The database refuses writes (SQLite: another connection holds an exclusive lock;
+    PostgreSQL: read-only by default) until ``end()``; ``db`` is a handle that sees it."""
+
+    def __init__(self, db: Database) -> None:
+        self.base = db
+        if db.is_sqlite:
+            assert db.sqlite_path is not None
+            self.locker: Any = sqlite3.connect(db.sqlite_path, isolation_level=None)
+            self.locker.execute("BEGIN EXCLUSIVE")
+            self.db = Database(str(db.url), busy_timeout_ms=100)
+        else:
+            self.pg_name = db.url.database
+            with db.engine.begin() as conn:
+                conn.execute(text(f'ALTER DATABASE "{self.pg_name}" '
+                                  "SET default_transaction_read_only = on"))
+            self.db = Database(db.url.render_as_string(hide_password=False))
+
+    def end(self) -> None:
+        if self.base.is_sqlite:
+            self.locker.execute("ROLLBACK")
+            self.locker.close()
+        else:
+            with self.base.engine.begin() as conn:
+                conn.execute(text(f'ALTER DATABASE "{self.pg_name}" '
+                                  "RESET default_transaction_read_only"))
+        self.db.dispose()
+
+
+def _emit_outage_events(host: _EventsOnly, run_id: int) -> None:
+    host.events.emit("run", f"run {run_id} started", run_id=run_id, status="running")
+    host.events.emit("stage", "stage 1 started", run_id=run_id, stage=1, status="started")
+    host.events.emit("alarm_raised", "overforce", severity="fault", code="OVERFORCE",
+                     run_id=run_id)
+    host.events.emit("state", "REGULATING -> FAULT (overforce)", severity="fault",
+                     state="FAULT", previous="REGULATING", reason="overforce")
+    host.events.emit("run", f"run {run_id} faulted: overforce", severity="fault",
+                     run_id=run_id, status="faulted", reason="overforce")
+    host.events.emit("config", "setpoint 3 N", setpoint_n=3.0)  # after the run: no run id
+
+
+def _stored_events(db: Database, run_id: int) -> dict[str, Any]:
+    with db.session() as s:
+        alarms = s.scalars(select(AlarmRecord).where(AlarmRecord.code == "OVERFORCE")).all()
+        states = s.scalars(select(Event).where(Event.kind == "state")).all()
+        configs = s.scalars(select(Event).where(Event.kind == "config")).all()
+        run = runs_repo.get_run(s, run_id)
+        return {"alarms": [(a.code, a.run_id) for a in alarms],
+                "states": [(e.message, e.run_id) for e in states],
+                "configs": [(e.message, e.run_id) for e in configs],
+                "run": (run.status, run.reason), "stage": run.stages[0].status,
+                "events": s.scalar(select(func.count()).select_from(Event))}
+
+
+def test_events_of_an_outage_survive_a_crash_in_a_journal_replayed_once(
+        db: Database, tmp_path: Path) -> None:
+    """A crash (or power loss) during a storage outage loses nothing of the loop's events:
+    the sink journals a batch the database refused, and the next start stores it, with
+    the run context and times the sink would have used, and deletes the journal."""
+    from server.eventsink import replay_event_journals
+    from server.status import CellInfo
+
+    run_id = new_run(db)
+    journal_dir = tmp_path / "spill"
+    host = _EventsOnly()
+    outage = _Outage(db)
+    sink = EventSink(outage.db, host, CellInfo(host, 0.03), "cell-1",  # type: ignore[arg-type]
+                     journal_dir=journal_dir)
+    t_emit = time.time()
+    _emit_outage_events(host, run_id)
+    sink.flush()
+    assert sink.failing and sink.written == 0
+    (journal,) = journal_dir.glob("events-*.jsonl")
+    assert len(journal.read_text().splitlines()) == 6
+    host.events.emit("config", "gains changed")  # a second failed pass appends only the new
+    sink.flush()
+    assert len(journal.read_text().splitlines()) == 7
+    # The process dies here: the sink never gets to store them.
+    outage.end()
+    assert replay_event_journals(db, journal_dir, cell_id="cell-1") == 6  # not the start
+    assert list(journal_dir.glob("events-*.jsonl")) == []
+    got = _stored_events(db, run_id)
+    assert got["alarms"] == [("OVERFORCE", run_id)]
+    assert got["states"] == [("REGULATING -> FAULT (overforce)", run_id)]
+    assert got["configs"] == [("setpoint 3 N", None), ("gains changed", None)]
+    assert got["run"] == ("faulted", "overforce") and got["stage"] == "faulted"
+    with db.session() as s:
+        alarm = s.scalars(select(AlarmRecord)).one()
+        assert abs(alarm.raised_at.timestamp() - t_emit) < 0.5  # the loop's time
+
+
+def test_a_journal_whose_events_were_stored_before_the_crash_adds_nothing(
+        db: Database, tmp_path: Path) -> None:
+    # The crash came between the commit of a retried batch and the deletion of its journal:
+    # the replay finds every event stored and writes none again. A torn last line (the
+    # crash in the middle of an append) is skipped.
+    from server.eventsink import replay_event_journals
+    from server.status import CellInfo
+
+    run_id = new_run(db)
+    journal_dir = tmp_path / "spill"
+    host = _EventsOnly()
+    outage = _Outage(db)
+    sink = EventSink(outage.db, host, CellInfo(host, 0.03), "cell-1",  # type: ignore[arg-type]
+                     journal_dir=journal_dir)
+    _emit_outage_events(host, run_id)
+    sink.flush()
+    (journal,) = journal_dir.glob("events-*.jsonl")
+    kept = journal.read_bytes()
+    outage.end()
+    sink.db = db
+    sink.flush()  # storage is back: stored, and the journal goes
+    assert not sink.failing and sink.written == 6 and not journal.exists()
+    stored = _stored_events(db, run_id)
+    journal.write_bytes(kept + b'{"seq": 99, "wall_ti')  # as the crash left it
+    assert replay_event_journals(db, journal_dir, cell_id="cell-1") == 0
+    assert _stored_events(db, run_id) == stored
+    assert not journal.exists()
 
 
 # -- many cells, one PostgreSQL database ----------------------------------------------------
