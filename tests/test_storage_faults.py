@@ -1047,6 +1047,25 @@ def test_a_journal_whose_events_were_stored_before_the_crash_adds_nothing(
     assert not journal.exists()
 
 
+def test_an_event_journal_that_cannot_be_written_keeps_the_events_in_memory(
+        tmp_path: Path) -> None:
+    # A full or broken disk under the spill directory: the append is logged, never raised
+    # into the sink's thread, and the events stay in the loop's EventLog for the retry.
+    from control.events import Event as LoopEvent
+    from server.eventjournal import EventJournal, JournaledEvent
+
+    blocker = tmp_path / "spill"
+    blocker.write_text("a file where the directory should be")
+    journal = EventJournal(blocker)
+    ev = LoopEvent(1, time.time(), "config", "x")
+    journal.append([JournaledEvent(ev, None)])
+    assert journal.failing and journal.path is None and journal.last_seq == 0
+    blocker.unlink()
+    journal.append([JournaledEvent(ev, None)])  # the disk is back: the next pass writes
+    assert not journal.failing and journal.last_seq == 1 and journal.path is not None
+    assert journal.path.read_text().count("\n") == 1
+
+
 # -- many cells, one PostgreSQL database ----------------------------------------------------
 
 
