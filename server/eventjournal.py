@@ -82,8 +82,10 @@ class EventJournal:
                 self.path = new_journal_path(self.directory)
             fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
             try:
-                for je in new:  # one write per line: a crash cuts at most the last one
-                    os.write(fd, _line(je.event, je.run_id))
+                for je in new:  # line by line: a crash cuts at most the last one
+                    data = _line(je.event, je.run_id)
+                    while data:
+                        data = data[os.write(fd, data):]
                 os.fsync(fd)
             finally:
                 os.close(fd)
@@ -92,6 +94,9 @@ class EventJournal:
                 log.error("could not journal %d loop events to %s: %s (they stay in memory)",
                           len(new), self.directory, exc)
             self.failing = True
+            # A line may be cut here: the next append starts a new file rather than write
+            # after it (the replay skips the cut line and what another file repeats).
+            self.path = None
             return
         self.failing = False
         self.last_seq = new[-1].event.seq

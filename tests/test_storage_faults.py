@@ -44,6 +44,7 @@ import multiprocessing as mp
 import os
 import pwd
 import re
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -1064,6 +1065,41 @@ def test_an_event_journal_that_cannot_be_written_keeps_the_events_in_memory(
     journal.append([JournaledEvent(ev, None)])  # the disk is back: the next pass writes
     assert not journal.failing and journal.last_seq == 1 and journal.path is not None
     assert journal.path.read_text().count("\n") == 1
+
+
+def test_a_full_disk_under_the_event_journal_loses_no_event(db: Database,
+                                                            tmp_path: Path) -> None:
+    """ENOSPC in the middle of a journal append (a real 64 KiB tmpfs): the cut line is
+    skipped, the next append starts a new file with everything not yet journaled, and
+    the replay stores every event once."""
+    from control.events import Event as LoopEvent
+    from server.eventjournal import EventJournal, JournaledEvent, list_journals
+    from server.eventsink import replay_event_journals
+
+    t0 = time.time()
+    events = [LoopEvent(i, t0 + i * 1e-3, "config", f"change {i} " + "x" * 400)
+              for i in range(1, 301)]  # ~130 kB of lines: twice the file system
+    with tmpfs(tmp_path / "tiny", "64k") as fs:
+        journal = EventJournal(fs)
+        journal.append([JournaledEvent(e, None) for e in events[:50]])
+        assert not journal.failing and journal.last_seq == 50
+        first = journal.path
+        journal.append([JournaledEvent(e, None) for e in events])  # does not fit
+        assert journal.failing and journal.last_seq == 50 and journal.path is None
+        assert first is not None
+        keep = tmp_path / "spill"  # what the next start will find
+        keep.mkdir()
+        shutil.move(first, keep / first.name)  # frees the space
+        journal.append([JournaledEvent(e, None) for e in events[:150]])
+        assert not journal.failing and journal.last_seq == 150
+        assert journal.path is not None and journal.path != first
+        shutil.move(journal.path, keep / journal.path.name)
+    assert len(list_journals(keep)) == 2
+    assert replay_event_journals(db, keep, cell_id="cell-1") == 150
+    with db.session() as s:
+        msgs = s.scalars(select(Event.message).where(Event.kind == "config")
+                         .order_by(Event.time)).all()
+    assert msgs == [e.message for e in events[:150]]
 
 
 # -- many cells, one PostgreSQL database ----------------------------------------------------
