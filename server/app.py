@@ -22,6 +22,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy.exc import DBAPIError
 
 from control import commands as C
 from control.fuzzy_pid import PRESETS
@@ -34,11 +35,11 @@ from server.auth.ratelimit import LoginRateLimiter
 from server.db import runs as run_repo
 from server.db.errors import ConflictError, NotFoundError
 from server.db.recipes import seed_default_recipes
-from server.db.session import Database
-from server.eventsink import EventSink, replay_event_journals
+from server.db.session import Database, release_traceback
+from server.eventsink import EventSink, is_storage_error, replay_event_journals
 from server.hosting import LoopSpec, make_host
 from server.hub import TelemetryHub
-from server.recorder import Recorder, replay_spill_dir
+from server.recorder import Recorder, fault_kind, replay_spill_dir
 from server.routers import (
     audit,
     auth,
@@ -186,6 +187,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(ConflictError)
     async def _conflict(_: Request, exc: ConflictError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(DBAPIError)
+    async def _storage_down(request: Request, exc: DBAPIError) -> JSONResponse:
+        # The database is locked, read-only, full or away: the request changed nothing,
+        # and the client may retry; say so instead of a bare 500. Other driver errors are
+        # bugs and stay 500s with their traceback in the log.
+        if not is_storage_error(exc):
+            raise exc
+        kind = fault_kind(str(exc.orig or exc))
+        release_traceback(exc)
+        log.warning("%s %s: storage unavailable (%s)", request.method, request.url.path, kind)
+        return JSONResponse({"detail": f"storage unavailable (database {kind}): nothing was "
+                                       f"changed; retry in a few seconds"},
+                            status_code=503, headers={"Retry-After": "5"})
 
     app.include_router(auth.router, prefix="/api/v1")
     app.include_router(control.router, prefix="/api/v1")

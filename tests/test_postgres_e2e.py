@@ -138,9 +138,16 @@ def test_server_reports_and_survives_a_locked_database(tmp_path: Path) -> None:
                     time.sleep(0.5)
                 # The live status needs no database: it answers during the outage.
                 status = c.get("/api/v1/status").json()
+                # A change that needs the database: a clear 503, to retry, and nothing done.
+                refused = c.post("/api/v1/recipes", json=short_recipe("during the lock"))
             finally:
                 locker.execute("ROLLBACK")
                 locker.close()
+            assert refused.status_code == 503, refused.text
+            assert "storage unavailable (database locked)" in refused.json()["detail"]
+            assert refused.headers["retry-after"] == "5"
+            names = [r["name"] for r in c.get("/api/v1/recipes").json()]
+            assert "during the lock" not in names
             degraded = [s for s in seen if s["code"] == 503]
             assert degraded, seen
             assert all(s["storage"]["state"] == "degraded" for s in degraded)
