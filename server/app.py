@@ -33,10 +33,10 @@ from server.audit import AuditMiddleware, AuditTrail
 from server.auth.principal import Authenticator
 from server.auth.ratelimit import LoginRateLimiter
 from server.db import runs as run_repo
-from server.db.errors import ConflictError, NotFoundError
+from server.db.errors import ConflictError, NotFoundError, is_storage_error
 from server.db.recipes import seed_default_recipes
 from server.db.session import Database, release_traceback
-from server.eventsink import EventSink, is_storage_error, replay_event_journals
+from server.eventsink import EventSink, replay_event_journals
 from server.hosting import LoopSpec, make_host
 from server.hub import TelemetryHub
 from server.recorder import Recorder, fault_kind, replay_spill_dir

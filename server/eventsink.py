@@ -26,19 +26,12 @@ from types import SimpleNamespace
 from typing import Any
 
 from sqlalchemy import select
-from sqlalchemy.exc import (
-    DataError,
-    DBAPIError,
-    IntegrityError,
-    NotSupportedError,
-    ProgrammingError,
-)
 
 from control.events import Event
 from server import eventjournal
 from server.db import events as ev_repo
 from server.db import runs as run_repo
-from server.db.errors import RepositoryError
+from server.db.errors import RepositoryError, is_storage_error
 from server.db.models import AlarmRecord
 from server.db.models import Event as EventRow
 from server.db.session import Database, release_traceback
@@ -49,16 +42,6 @@ log = logging.getLogger("polishcell.events")
 
 RUN_STATUS = {"running", "held", "completed", "stopped", "faulted"}
 _ENDED = ("completed", "stopped", "faulted")
-
-
-def is_storage_error(exc: BaseException) -> bool:
-    """True when the database could not take the write at all (retry later), False when
-    this event's own data was refused or the event is malformed (drop it)."""
-    if isinstance(exc, (IntegrityError, DataError, ProgrammingError, NotSupportedError)):
-        return False
-    # OperationalError (locked, disk full, I/O, connection lost), InternalError (PostgreSQL:
-    # read-only transaction), InterfaceError, and the generic DatabaseError.
-    return isinstance(exc, (DBAPIError, OSError))
 
 
 class EventSink:

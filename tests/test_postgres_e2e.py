@@ -25,7 +25,7 @@ from typing import Any
 import httpx
 import pytest
 from pg import PgServer
-from server_proc import ServerProcess, quick_recipe
+from server_proc import ServerProcess, eventually, quick_recipe
 from sqlalchemy import text
 
 from server.db.session import Database
@@ -289,3 +289,36 @@ def test_an_estop_during_an_outage_survives_a_crash_of_the_server(tmp_path: Path
             assert codes.count("ESTOP") == 1, codes
     finally:
         srv.stop()
+
+
+@pytest.mark.postgres
+def test_an_estop_works_while_the_plant_database_is_unreachable(pg_server: PgServer,
+                                                                 tmp_path: Path) -> None:
+    """The cell's PostgreSQL goes away (connections refused, open ones cut): nothing that
+    needs the database works, 503 to retry, but an E-STOP that presents credentials
+    still stops the cell although they cannot be checked."""
+    with pg_server.database(migrated=False) as url:
+        name = url.rsplit("/", 1)[1]
+        srv = ServerProcess(tmp_path / "cell", POLISHCELL_DATABASE_URL=url).start(timeout=90)
+        try:
+            with srv.client(timeout=30) as c:
+                assert c.get("/api/v1/status").json()["state"] == "IDLE"
+                pg_server.execute(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS false')
+                pg_server.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                                  f"WHERE datname = '{name}'")
+                try:
+                    sp = c.put("/api/v1/setpoint", json={"force_n": 3.0})
+                    assert sp.status_code == 503, sp.text
+                    assert "storage unavailable" in sp.json()["detail"]
+                    anon = httpx.post(srv.url + "/api/v1/control/estop", timeout=30)
+                    assert anon.status_code == 401, anon.text  # no credentials, no E-STOP
+                    r = c.post("/api/v1/control/estop")
+                    assert r.status_code == 202, r.text
+                    time.sleep(0.5)
+                finally:
+                    pg_server.execute(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
+                st = eventually(lambda: (s := c.get("/api/v1/status")).status_code == 200
+                                and s.json(), 15, "status once the database is back")
+                assert st["state"] == "ESTOP", st
+        finally:
+            srv.stop()

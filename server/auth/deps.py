@@ -15,11 +15,13 @@ panel (a loopback client) without login when ``kiosk_estop`` is set.
 from __future__ import annotations
 
 import hmac
+import logging
 from collections.abc import Awaitable, Callable
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.exc import DBAPIError
 
 from server.auth.principal import (
     BACKGROUND_HEADER,
@@ -32,6 +34,10 @@ from server.auth.principal import (
 )
 from server.auth.ratelimit import LoginRateLimiter
 from server.auth.roles import Role
+from server.db.errors import is_storage_error
+from server.db.session import release_traceback
+
+log = logging.getLogger("polishcell.auth")
 
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
@@ -134,11 +140,36 @@ async def require_session(request: Request, principal: PrincipalDep) -> Principa
     return principal
 
 
-async def estop_allowed(request: Request, principal: PrincipalDep) -> Principal:
+def estop_principal(
+    request: Request,
+    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
+    cookie: Annotated[str | None, Depends(cookie_scheme)],
+) -> Principal | None:
+    """``current_principal`` for the E-STOP: when the credentials cannot be checked because
+    the database is unreachable, an E-STOP that presents some is let through as
+    ``unverified`` (logged) rather than refused. Stopping is the safe direction, and an
+    E-STOP must not depend on the plant database being up."""
+    try:
+        return current_principal(request, bearer, cookie)
+    except DBAPIError as exc:
+        if not is_storage_error(exc) or (bearer is None and not cookie):
+            raise
+        release_traceback(exc)
+        log.warning("E-STOP from %s with credentials the database could not check (%s): "
+                    "accepted as unverified", client_addr(request), type(exc).__name__)
+        principal = Principal(name="unverified", role=Role.viewer, kind="unverified")
+        request.state.principal = principal
+        return principal
+
+
+async def estop_allowed(
+        request: Request,
+        principal: Annotated[Principal | None, Depends(estop_principal)]) -> Principal:
     """E-STOP: any authenticated caller, whatever the role, with no CSRF token needed (an
     E-STOP must never be refused because a page lost its token; SameSite=Strict already
     keeps other sites' pages from sending the cookie); the loopback panel when
-    ``kiosk_estop`` is set."""
+    ``kiosk_estop`` is set; and, while the database is unreachable, any caller presenting
+    credentials (``estop_principal``)."""
     if principal is not None:
         return principal
     if request.app.state.settings.kiosk_estop and is_loopback(client_addr(request)):

@@ -35,7 +35,8 @@ CSRF_HEADER = "X-CSRF-Token"
 # the HMI's background polls must not keep an unattended session alive for ever.
 BACKGROUND_HEADER = "X-Polishcell-Background"
 
-Kind = Literal["session", "token", "kiosk"]
+# "unverified": an E-STOP whose credentials the database could not check (auth.deps)
+Kind = Literal["session", "token", "kiosk", "unverified"]
 
 
 @dataclass(frozen=True)

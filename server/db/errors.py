@@ -6,6 +6,14 @@ them through as ``detail`` unchanged.
 
 from __future__ import annotations
 
+from sqlalchemy.exc import (
+    DataError,
+    DBAPIError,
+    IntegrityError,
+    NotSupportedError,
+    ProgrammingError,
+)
+
 
 class RepositoryError(Exception):
     """Base class; ``str(err)`` is the reason shown to the client."""
@@ -17,3 +25,14 @@ class NotFoundError(RepositoryError):
 
 class ConflictError(RepositoryError):
     """The request is valid but the current state forbids it (HTTP 409)."""
+
+
+def is_storage_error(exc: BaseException) -> bool:
+    """True when the database could not take the request at all (locked, read-only, full,
+    unreachable: retry later), False when the request's own data was refused (a bug or bad
+    data: retrying cannot help)."""
+    if isinstance(exc, (IntegrityError, DataError, ProgrammingError, NotSupportedError)):
+        return False
+    # OperationalError (locked, disk full, I/O, connection lost), InternalError (PostgreSQL:
+    # read-only transaction), InterfaceError, and the generic DatabaseError.
+    return isinstance(exc, (DBAPIError, OSError))
