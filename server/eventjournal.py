@@ -5,12 +5,12 @@ storage outage and retries them; that covers an outage, not a crash or power los
 one, which would lose the alarms, state changes and run ends of the outage. So whenever a
 batch fails on the database, the sink appends the events it has not journaled yet to
 ``<spill_dir>/events-<UTC>-<pid>-<n>.jsonl``, one JSON object per line, and ``fsync``s the
-file; once the database has taken them all, the file is deleted. At start-up
-``replay_event_journals`` stores what a stopped or crashed server left, before interrupted
-runs are closed (docs/reliability.md, "Storage faults").
+file (and the directory when the file is new); once the database has taken them all, the
+file is deleted. At start-up ``replay_event_journals`` stores what a stopped or crashed
+server left, before interrupted runs are closed (docs/reliability.md, "Storage faults").
 
-Each line is written whole with one ``write``; a line cut by a crash (the last one) is
-skipped on replay. Every line carries the run the sink would have filed the event under,
+A line cut by a crash (the last one) is skipped on replay; after a failed append the next
+one starts a new file. Every line carries the run the sink would have filed the event under,
 so the replay files it the same way without the events that came before.
 """
 
@@ -21,31 +21,20 @@ import logging
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from control.events import Event
+from server import spill
 
 log = logging.getLogger("polishcell.events")
 
 FILE_GLOB = "events-*.jsonl"
-_counter = 0
-
-
-def new_journal_path(directory: Path) -> Path:
-    """A new file name that sorts after every earlier one (UTC time, pid, counter)."""
-    global _counter
-    _counter += 1
-    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
-    return directory / f"events-{stamp}-{os.getpid()}-{_counter:06d}.jsonl"
 
 
 def list_journals(directory: Path) -> list[Path]:
     """Journals waiting for replay, oldest first."""
-    if not directory.is_dir():
-        return []
-    return sorted(p for p in directory.glob(FILE_GLOB) if p.is_file())
+    return spill.list_files(directory, FILE_GLOB)
 
 
 @dataclass(frozen=True)
@@ -78,8 +67,9 @@ class EventJournal:
             return
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
+            created = self.path is None
             if self.path is None:
-                self.path = new_journal_path(self.directory)
+                self.path = spill.dated_path(self.directory, "events", ".jsonl")
             fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
             try:
                 for je in new:  # line by line: a crash cuts at most the last one
@@ -89,6 +79,8 @@ class EventJournal:
                 os.fsync(fd)
             finally:
                 os.close(fd)
+            if created:  # the new file's directory entry must survive a power loss too
+                spill.fsync_dir(self.directory)
         except OSError as exc:
             if not self.failing:
                 log.error("could not journal %d loop events to %s: %s (they stay in memory)",

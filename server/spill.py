@@ -74,19 +74,29 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def new_spill_path(spill_dir: Path) -> Path:
-    """A new file name that sorts after every earlier one (UTC time, pid, counter)."""
+def dated_path(directory: Path, prefix: str, suffix: str) -> Path:
+    """A new file name that sorts after every earlier one (UTC time, pid, counter); also
+    used for the event journal (server.eventjournal)."""
     global _counter
     _counter += 1
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
-    return spill_dir / f"samples-{stamp}-{os.getpid()}-{_counter:06d}.bin"
+    return directory / f"{prefix}-{stamp}-{os.getpid()}-{_counter:06d}{suffix}"
+
+
+def list_files(directory: Path, pattern: str) -> list[Path]:
+    """Files matching ``pattern`` in ``directory``, oldest first (name order = write order)."""
+    if not directory.is_dir():
+        return []
+    return sorted(p for p in directory.glob(pattern) if p.is_file())
+
+
+def new_spill_path(spill_dir: Path) -> Path:
+    return dated_path(spill_dir, "samples", ".bin")
 
 
 def list_spill_files(spill_dir: Path) -> list[Path]:
-    """Spill files waiting for replay, oldest first (the name order is the write order)."""
-    if not spill_dir.is_dir():
-        return []
-    return sorted(p for p in spill_dir.glob(FILE_GLOB) if p.is_file())
+    """Spill files waiting for replay, oldest first."""
+    return list_files(spill_dir, FILE_GLOB)
 
 
 def _write_all(fd: int, data: bytes, offset: int = 0) -> None:

@@ -48,6 +48,17 @@ def wait_run(c: httpx.Client, run_id: int, timeout: float = 180) -> dict[str, An
     raise AssertionError(f"run {run_id} still {run.get('status')} after {timeout} s")
 
 
+def start_regulating(c: httpx.Client, serial: str) -> int:
+    """Start a run of the seeded paper recipe; its id once the tool regulates."""
+    r = c.post("/api/v1/runs", json={"recipe_id": 1, "part_serial": serial})
+    assert r.status_code == 201, r.text
+    deadline = time.monotonic() + 60
+    while c.get("/api/v1/status").json()["state"] != "REGULATING":
+        assert time.monotonic() < deadline, "the run never reached REGULATING"
+        time.sleep(0.3)
+    return int(r.json()["id"])
+
+
 @pytest.mark.postgres
 def test_two_cells_share_one_postgresql_database(pg_server: PgServer, tmp_path: Path) -> None:
     with pg_server.database(migrated=False) as url:  # empty: the servers migrate it
@@ -192,13 +203,7 @@ def test_server_killed_during_an_outage_replays_its_spill_at_restart(tmp_path: P
     locker: sqlite3.Connection | None = None
     try:
         with srv.client(timeout=30) as c:
-            r = c.post("/api/v1/runs", json={"recipe_id": 1, "part_serial": "SN-KILL"})
-            assert r.status_code == 201, r.text
-            run_id = r.json()["id"]
-            deadline = time.monotonic() + 60
-            while c.get("/api/v1/status").json()["state"] != "REGULATING":
-                assert time.monotonic() < deadline
-                time.sleep(0.3)
+            run_id = start_regulating(c, "SN-KILL")
         time.sleep(1.0)
         locker = sqlite3.connect(path, isolation_level=None)
         locker.execute("BEGIN EXCLUSIVE")
@@ -253,13 +258,7 @@ def test_an_estop_during_an_outage_survives_a_crash_of_the_server(tmp_path: Path
     locker: sqlite3.Connection | None = None
     try:
         with srv.client(timeout=30) as c:
-            r = c.post("/api/v1/runs", json={"recipe_id": 1, "part_serial": "SN-ESTOP"})
-            assert r.status_code == 201, r.text
-            run_id = r.json()["id"]
-            deadline = time.monotonic() + 60
-            while c.get("/api/v1/status").json()["state"] != "REGULATING":
-                assert time.monotonic() < deadline
-                time.sleep(0.3)
+            run_id = start_regulating(c, "SN-ESTOP")
             locker = sqlite3.connect(path, isolation_level=None)
             locker.execute("BEGIN EXCLUSIVE")
             estop_wall = time.time()

@@ -957,6 +957,18 @@ class _Outage:
         self.db.dispose()
 
 
+def _sink_in_an_outage(db: Database, journal_dir: Path) -> tuple[_EventsOnly, _Outage,
+                                                                  EventSink]:
+    """An event sink with a journal, on a database in an outage from now on."""
+    from server.status import CellInfo
+
+    host = _EventsOnly()
+    outage = _Outage(db)
+    sink = EventSink(outage.db, host, CellInfo(host, 0.03), "cell-1",  # type: ignore[arg-type]
+                     journal_dir=journal_dir)
+    return host, outage, sink
+
+
 def _emit_outage_events(host: _EventsOnly, run_id: int) -> None:
     host.events.emit("run", f"run {run_id} started", run_id=run_id, status="running")
     host.events.emit("stage", "stage 1 started", run_id=run_id, stage=1, status="started")
@@ -988,14 +1000,10 @@ def test_events_of_an_outage_survive_a_crash_in_a_journal_replayed_once(
     the sink journals a batch the database refused, and the next start stores it, with
     the run context and times the sink would have used, and deletes the journal."""
     from server.eventsink import replay_event_journals
-    from server.status import CellInfo
 
     run_id = new_run(db)
     journal_dir = tmp_path / "spill"
-    host = _EventsOnly()
-    outage = _Outage(db)
-    sink = EventSink(outage.db, host, CellInfo(host, 0.03), "cell-1",  # type: ignore[arg-type]
-                     journal_dir=journal_dir)
+    host, outage, sink = _sink_in_an_outage(db, journal_dir)
     t_emit = time.time()
     _emit_outage_events(host, run_id)
     sink.flush()
@@ -1025,14 +1033,10 @@ def test_a_journal_whose_events_were_stored_before_the_crash_adds_nothing(
     # the replay finds every event stored and writes none again. A torn last line (the
     # crash in the middle of an append) is skipped.
     from server.eventsink import replay_event_journals
-    from server.status import CellInfo
 
     run_id = new_run(db)
     journal_dir = tmp_path / "spill"
-    host = _EventsOnly()
-    outage = _Outage(db)
-    sink = EventSink(outage.db, host, CellInfo(host, 0.03), "cell-1",  # type: ignore[arg-type]
-                     journal_dir=journal_dir)
+    host, outage, sink = _sink_in_an_outage(db, journal_dir)
     _emit_outage_events(host, run_id)
     sink.flush()
     (journal,) = journal_dir.glob("events-*.jsonl")
