@@ -11,6 +11,7 @@ import itertools
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -54,3 +55,25 @@ class EventLog:
             if not self._events or self._events[-1].seq <= seq:
                 return []
             return [e for e in self._events if e.seq > seq]
+
+    def wait_for(self, after_seq: int, match: Callable[[Event], bool],
+                 timeout_s: float) -> Event | None:
+        """The first event after ``after_seq`` that ``match`` accepts, polled every 10 ms for
+        up to ``timeout_s``; None on time-out. For callers off the loop (the API waiting
+        for the loop's answer to a command), never the loop itself."""
+        deadline = time.monotonic() + timeout_s
+        seq = after_seq
+        while True:
+            for ev in self.since(seq):
+                seq = ev.seq
+                if match(ev):
+                    return ev
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.01)
+
+
+def is_refusal(ev: Event, *commands: str) -> bool:
+    """Whether ``ev`` is the loop refusing one of ``commands`` (command class names)."""
+    return (ev.kind == "command" and ev.data.get("accepted") is False
+            and ev.data.get("command") in commands)

@@ -11,7 +11,6 @@ controller gains for engineers; E-STOP for anyone authenticated (server.auth.dep
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import asdict, replace
 from typing import Any, Literal
 
@@ -19,6 +18,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from control import commands as C
+from control.events import is_refusal
 from control.fuzzy_pid import PRESETS
 from server.audit import audit
 from server.auth.deps import Engineer, Operator, Viewer, estop_allowed
@@ -149,22 +149,18 @@ def _reset(request: Request, state: str) -> CommandOut:
     """Submit a reset and wait for the loop: alarms cleared, or the refusal with its reason
     (the loop knows what the server cannot: whether the cause persists, when it retracted)."""
     host = _host(request)
-    events = host.events
-    seq = events.last_seq
+    seq = host.events.last_seq
     host.submit(C.Reset())
-    deadline = time.monotonic() + RESET_WAIT_S
-    while time.monotonic() < deadline:
-        for ev in events.since(seq):
-            seq = ev.seq
-            if ev.kind == "alarm_cleared" and ev.data.get("code") == "ALL":
-                return CommandOut(accepted=True, command="reset", state=state, applied=True,
-                                  detail="alarms reset; the cell is IDLE")
-            if ev.kind == "command" and ev.data.get("command") == "Reset" \
-                    and ev.data.get("accepted") is False:
-                raise HTTPException(409, detail=ev.message)
-        time.sleep(0.01)
-    return CommandOut(accepted=True, command="reset", state=state,
-                      detail="sent; the loop has not answered yet")
+    ev = host.events.wait_for(
+        seq, lambda e: is_refusal(e, "Reset")
+        or (e.kind == "alarm_cleared" and e.data.get("code") == "ALL"), RESET_WAIT_S)
+    if ev is None:
+        return CommandOut(accepted=True, command="reset", state=state,
+                          detail="sent; the loop has not answered yet")
+    if is_refusal(ev, "Reset"):
+        raise HTTPException(409, detail=ev.message)
+    return CommandOut(accepted=True, command="reset", state=state, applied=True,
+                      detail="alarms reset; the cell is IDLE")
 
 
 def _gains_dict(g: Any) -> dict[str, Any]:

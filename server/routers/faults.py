@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import random
 import threading
-import time
 from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
@@ -28,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
 
 from control import commands as C
 from control.daq import AI_NAMES, AO_NAMES
-from control.events import Event
+from control.events import Event, is_refusal
 from control.sim.faults import CHANNEL_FAULTS, DAQ_FAULTS, FAULT_KINDS, Fault, FaultSet
 from server.audit import audit
 from server.auth.deps import Engineer
@@ -158,19 +157,12 @@ def _validate(body: FaultIn) -> dict[str, Any]:
 
 def _wait_for_loop(request: Request, after_seq: int, match: Any) -> tuple[bool, Event | None]:
     """Wait for the loop's confirmation (``match(event)`` -> True) or refusal event."""
-    events = _host(request).events
-    deadline = time.monotonic() + CONFIRM_TIMEOUT_S
-    seq = after_seq
-    while time.monotonic() < deadline:
-        for ev in events.since(seq):
-            seq = ev.seq
-            if ev.kind == "command" and ev.data.get("command") in ("InjectFault", "ClearFaults") \
-                    and ev.data.get("accepted") is False:
-                return False, ev
-            if match(ev):
-                return True, ev
-        time.sleep(0.01)
-    return False, None
+    ev = _host(request).events.wait_for(
+        after_seq, lambda e: match(e) or is_refusal(e, "InjectFault", "ClearFaults"),
+        CONFIRM_TIMEOUT_S)
+    if ev is None:
+        return False, None
+    return not is_refusal(ev, "InjectFault", "ClearFaults"), ev
 
 
 def _require_sim(request: Request) -> None:
