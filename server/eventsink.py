@@ -44,6 +44,21 @@ RUN_STATUS = {"running", "held", "completed", "stopped", "faulted"}
 _ENDED = ("completed", "stopped", "faulted")
 
 
+def run_after(ev: Event, run: int | None) -> int | None:
+    """The run the sink files events without a run id under, after ``ev``: a run's start
+    makes it current; its end, or the loop refusing to start it, ends it."""
+    d = ev.data
+    rid = int(d.get("run_id") or 0)
+    if not rid:
+        return run
+    if ev.kind == "run" and d.get("status") in RUN_STATUS and ev.message.endswith("started"):
+        return rid
+    if run == rid and ((ev.kind == "run" and d.get("status") in _ENDED)
+                       or (ev.kind == "command" and d.get("command") == "StartRun")):
+        return None
+    return run
+
+
 class EventSink:
     def __init__(self, db: Database, host: ThreadHost | ProcessHost, info: CellInfo,
                  cell_id: str, poll_s: float = 0.1, journal_dir: Path | None = None) -> None:
@@ -122,20 +137,14 @@ class EventSink:
 
     def _journal(self, events: list[Event]) -> None:
         """Put events the database would not take on disk, each with the run the sink files
-        it under (worked out as ``_write`` would, without touching the database)."""
+        it under (``run_after``, the rule ``_write`` follows, without the database)."""
         if self.journal is None:
             return
         run = self.current_run
         out = []
         for ev in events:
-            d = ev.data
-            out.append(eventjournal.JournaledEvent(ev, d.get("run_id") or run))
-            rid = int(d.get("run_id") or 0)
-            if ev.kind == "run" and rid and ev.message.endswith("started"):
-                run = rid
-            elif run == rid and ((ev.kind == "run" and d.get("status") in _ENDED)
-                                 or (ev.kind == "command" and d.get("command") == "StartRun")):
-                run = None
+            out.append(eventjournal.JournaledEvent(ev, ev.data.get("run_id") or run))
+            run = run_after(ev, run)
         self.journal.append(out)
 
     def _stored(self) -> None:
@@ -143,6 +152,10 @@ class EventSink:
             self.journal.stored(self.cursor)
 
     def _write(self, s: Any, ev: Event) -> None:
+        self._store(s, ev)
+        self.current_run = run_after(ev, self.current_run)
+
+    def _store(self, s: Any, ev: Event) -> None:
         d = ev.data
         run_id = d.get("run_id") or self.current_run
         at = datetime.fromtimestamp(ev.wall_time_s, UTC)  # when the loop emitted it
@@ -181,8 +194,6 @@ class EventSink:
             run_repo.set_run_status(s, run_id, status, reason=reason or None, at=at)
         except RepositoryError as exc:
             log.info("run %s: %s", run_id, exc)
-        if self.current_run == run_id:
-            self.current_run = None
 
     def _run_event(self, s: Any, ev: Event, at: datetime) -> None:
         run_id = int(ev.data.get("run_id") or 0)
@@ -190,9 +201,8 @@ class EventSink:
         if not run_id or status not in RUN_STATUS:
             return
         if ev.message.endswith("started"):
-            self.current_run = run_id
             return  # the API created the run row already, with its start event
-        if status in ("completed", "stopped", "faulted"):
+        if status in _ENDED:
             self._end_run(s, run_id, status, ev.data.get("reason", ""), at)
         else:
             try:
