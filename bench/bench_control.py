@@ -42,6 +42,7 @@ import numpy as np
 
 from control import commands as C
 from control.model import step_metrics
+from control.recipes import PAPER_STAGES
 from control.safety import State
 from control.simulate import SimulateOptions, build_loop, run
 
@@ -200,7 +201,7 @@ def main() -> None:
         rows = pool.map(_accuracy_job, jobs, chunksize=1)
         step_rows = [] if args.no_step else pool.map(_step_job, steps, chunksize=1)
 
-    feed = args.feed_mm_min or 1200.0
+    feed = args.feed_mm_min or PAPER_STAGES[0].feed_mm_min
     print(f"stage 1 at {feed:g} mm/min, {args.cycles} cycle(s) per run, seeds {args.seeds}, "
           f"tool masses "
           f"{args.masses} kg; steady samples per run: "

@@ -98,7 +98,7 @@ def put_setpoint(body: SetpointIn, request: Request) -> CommandOut:
                                                               stage=status["run"]["stage"],
                                                               force_n=old))
     _host(request).submit(C.SetSetpoint(body.force_n))
-    return CommandOut(accepted=True, command="setpoint", state=_state(request),
+    return CommandOut(accepted=True, command="setpoint", state=status["state"],
                       detail=f"setpoint {body.force_n} N at the next cycle")
 
 
@@ -126,12 +126,13 @@ def post_control(action: Action, request: Request) -> CommandOut:
     loop refuses it, i.e. while a fault's cause persists or within 1 s of the valves
     going to the retract state (the tool still travels to its stop); ``applied`` says
     whether the alarms were cleared before the answer."""
-    state = _state(request)
+    status = build_status(request.app.state.cell)
+    state = status["state"]
     audit(request, f"control.{action}", {"state_before": state})
     if action == "enable":
         if state != "IDLE":
             raise HTTPException(409, detail=f"enable needs the cell IDLE; it is {state}")
-        run = build_status(request.app.state.cell)["run"]
+        run = status["run"]
         if run:  # a held run: the sequencer owns the tool until it is resumed or stopped
             raise HTTPException(409, detail=f"run {run['run_id']} is active; resume or stop it")
         cmd: Any = C.Enable()
