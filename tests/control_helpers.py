@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from control import commands as C
 from control.daq import create_backend
 from control.loop import ControlLoop, LoopConfig
+from control.recipes import PAPER_STAGES
 from control.robot import PathSpec
 from control.safety import State
 from control.sample import SampleRing
+from control.sequencer import Phase
 
 
 def make_loop(seed: int = 0, **config: object) -> ControlLoop:
@@ -29,3 +33,11 @@ def engage(loop: ControlLoop, settle_s: float = 1.5) -> None:
 def retract_volts(loop: ControlLoop) -> tuple[float, float]:
     a = loop.allocator.retract()
     return loop.cell.channel_map.valve_volts(a.p_rodless_mpa, a.p_rod_mpa)
+
+
+def start_stage1_run(loop: ControlLoop, run_id: int, until_feeding: bool = True) -> None:
+    """Submit a run of the paper's stage 1 (one cycle); unless told otherwise, run the loop
+    until the robot feeds."""
+    loop.submit(C.StartRun(run_id, (replace(PAPER_STAGES[0], cycles=1),)))
+    if until_feeding:
+        loop.run_for(until=lambda lp: lp.sequencer.phase is Phase.FEEDING, max_cycles=20000)

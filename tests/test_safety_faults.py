@@ -8,7 +8,7 @@ cause is present.
 from __future__ import annotations
 
 import pytest
-from control_helpers import engage, make_loop, retract_volts
+from control_helpers import engage, make_loop, retract_volts, start_stage1_run
 
 from control import commands as C
 from control.safety import Alarm, State
@@ -230,14 +230,8 @@ def test_an_estop_during_a_run_ends_the_run_and_a_reset_does_not_restart_it():
     # applied before the cycle noted its starting state, so they emitted no state event,
     # an E-STOP left the run active, and the reset after it sent the tool back onto the
     # part by itself (the run's sequencer engaged again from IDLE).
-    from dataclasses import replace
-
-    from control.recipes import PAPER_STAGES
-    from control.sequencer import Phase
-
     loop = make_loop(seed=2)
-    loop.submit(C.StartRun(7, (replace(PAPER_STAGES[0], cycles=1),)))
-    loop.run_for(until=lambda lp: lp.sequencer.phase is Phase.FEEDING, max_cycles=20000)
+    start_stage1_run(loop, 7)
     assert loop.sequencer.active
     seq = loop.events.last_seq
     loop.submit(C.EStop("drill"))
@@ -272,12 +266,8 @@ def test_enable_and_retract_are_in_the_events():
 
 
 def test_a_setpoint_during_a_run_is_refused_and_not_kept_for_later():
-    from dataclasses import replace
-
-    from control.recipes import PAPER_STAGES
-
     loop = make_loop(seed=2)
-    loop.submit(C.StartRun(3, (replace(PAPER_STAGES[0], cycles=1),)))
+    start_stage1_run(loop, 3, until_feeding=False)
     loop.run_for(1.0)
     seq = loop.events.last_seq
     loop.submit(C.SetSetpoint(4.0))
@@ -291,14 +281,10 @@ def test_a_setpoint_during_a_run_is_refused_and_not_kept_for_later():
 def test_enable_while_a_run_is_held_is_refused_and_moves_nothing():
     # Regression: it was accepted, went to PRELOAD and was retracted again by the held
     # run's sequencer in the same cycle.
-    from dataclasses import replace
-
-    from control.recipes import PAPER_STAGES
     from control.sequencer import Phase
 
     loop = make_loop(seed=2)
-    loop.submit(C.StartRun(4, (replace(PAPER_STAGES[0], cycles=1),)))
-    loop.run_for(until=lambda lp: lp.sequencer.phase is Phase.FEEDING, max_cycles=20000)
+    start_stage1_run(loop, 4)
     loop.submit(C.HoldRun())
     loop.run_for(3.0)
     assert loop.state is State.IDLE and loop.sequencer.phase is Phase.HELD
