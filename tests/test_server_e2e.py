@@ -196,3 +196,24 @@ def test_crash_mid_run_keeps_samples_and_marks_run_aborted(tmp_path: Path):
         assert r.status_code == 201, r.text
     finally:
         srv2.stop()
+
+
+def test_a_run_can_start_as_soon_as_the_status_shows_the_last_one_stopped(
+        server: ServerProcess):
+    # Regression: the status (from the loop's samples) shows a stopped run gone a fraction of
+    # a second before the run's end reaches the database through the event sink; a start in
+    # that window was refused with "already has an active run (N, held)".
+    c = server.client()
+    rid = c.post("/api/v1/recipes", json=SHORT_RECIPE).json()["id"]
+    for i in range(3):
+        r = c.post("/api/v1/runs", json={"recipe_id": rid, "part_serial": f"SN-BACK-{i}"})
+        assert r.status_code == 201, r.text
+        run_id = r.json()["id"]
+        eventually(lambda: c.get("/api/v1/status").json()["run"], timeout=5, what="run on")
+        assert c.post(f"/api/v1/runs/{run_id}/hold").status_code == 202
+        assert c.post(f"/api/v1/runs/{run_id}/stop").status_code == 202
+        eventually(lambda: (lambda st: st["run"] is None and st["state"] == "IDLE")(
+            c.get("/api/v1/status").json()), timeout=5, what="run gone from the status",
+            every_s=0.01)
+    eventually(lambda: c.get(f"/api/v1/runs/{run_id}").json()["status"] == "stopped", 5,
+               "the last run stopped in the database")

@@ -10,6 +10,7 @@ Everything here is for operators (and above).
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
@@ -25,6 +26,9 @@ from server.schemas.common import MAX_DB_INT, IdPath
 from server.status import build_status
 
 router = APIRouter(tags=["runs"], dependencies=[Operator])
+
+# Longest wait for the end of the loop's last run to be stored (see _await_stored_end).
+STORED_END_WAIT_S = 2.0
 
 
 class RunStartIn(BaseModel):
@@ -64,6 +68,7 @@ def start_run(body: RunStartIn, request: Request) -> RunStartOut:
     if status["state"] != "IDLE":
         raise HTTPException(409, detail=f"a run needs the cell IDLE; it is {status['state']}")
     settings = app.state.settings
+    _await_stored_end(app.state.db, settings.cell_id)
     try:
         with app.state.db.transaction() as s:
             run = run_repo.create_run(s, cell_id=settings.cell_id, recipe_id=body.recipe_id,
@@ -90,6 +95,24 @@ def start_run(body: RunStartIn, request: Request) -> RunStartOut:
                                  "recipe_version_id": out.recipe_version_id,
                                  "part_serial": out.part_serial})
     return out
+
+
+def _await_stored_end(db: Any, cell_id: str, timeout_s: float = STORED_END_WAIT_S) -> None:
+    """Give the database the time to learn that the loop's last run ended.
+
+    The loop has no run (checked by the caller), but the run's end reaches the database
+    through the event sink (host queue, then the sink's 0.1 s poll), a fraction of a second
+    behind the status: an MES that stops a run and starts the next at once would otherwise
+    be refused with "already has an active run". A run still active after ``timeout_s`` is
+    left to ``create_run`` to refuse, as before."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with db.session() as s:
+            if run_repo.active_run(s, cell_id) is None:
+                return
+        if time.monotonic() >= deadline:
+            return
+        time.sleep(0.05)
 
 
 def _abandon(request: Request, run_id: int, reason: str) -> None:
