@@ -18,6 +18,8 @@ import itertools
 import sqlite3
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -46,6 +48,20 @@ def wait_run(c: httpx.Client, run_id: int, timeout: float = 180) -> dict[str, An
             return run
         time.sleep(0.5)
     raise AssertionError(f"run {run_id} still {run.get('status')} after {timeout} s")
+
+
+@contextmanager
+def sqlite_write_lock(path: Path) -> Iterator[None]:
+    """Another connection holds SQLite's exclusive lock on ``path`` for the block: the
+    server's writes wait out their busy timeout and fail as "database is locked"."""
+    locker = sqlite3.connect(path, isolation_level=None)
+    try:
+        locker.execute("BEGIN EXCLUSIVE")
+        yield
+    finally:
+        if locker.in_transaction:
+            locker.execute("ROLLBACK")
+        locker.close()
 
 
 def start_regulating(c: httpx.Client, serial: str) -> int:
@@ -138,10 +154,8 @@ def test_server_reports_and_survives_a_locked_database(tmp_path: Path) -> None:
             assert r.status_code == 201, r.text
             run_id = r.json()["id"]
             time.sleep(2.0)
-            locker = sqlite3.connect(path, isolation_level=None)
-            locker.execute("BEGIN EXCLUSIVE")
             seen: list[dict[str, Any]] = []
-            try:
+            with sqlite_write_lock(path):
                 deadline = time.monotonic() + 8.0
                 while time.monotonic() < deadline:
                     h = httpx.get(srv.url + "/healthz", timeout=30)
@@ -151,9 +165,6 @@ def test_server_reports_and_survives_a_locked_database(tmp_path: Path) -> None:
                 status = c.get("/api/v1/status").json()
                 # A change that needs the database: a clear 503, to retry, and nothing done.
                 refused = c.post("/api/v1/recipes", json=short_recipe("during the lock"))
-            finally:
-                locker.execute("ROLLBACK")
-                locker.close()
             assert refused.status_code == 503, refused.text
             assert "storage unavailable (database locked)" in refused.json()["detail"]
             assert refused.headers["retry-after"] == "5"
@@ -200,13 +211,10 @@ def test_server_killed_during_an_outage_replays_its_spill_at_restart(tmp_path: P
     srv = ServerProcess(tmp_path / "data").start()
     path = srv.data_dir / "polishcell.db"
     spill_dir = srv.data_dir / "spill"
-    locker: sqlite3.Connection | None = None
-    try:
-        with srv.client(timeout=30) as c:
-            run_id = start_regulating(c, "SN-KILL")
-        time.sleep(1.0)
-        locker = sqlite3.connect(path, isolation_level=None)
-        locker.execute("BEGIN EXCLUSIVE")
+    with srv.client(timeout=30) as c:
+        run_id = start_regulating(c, "SN-KILL")
+    time.sleep(1.0)
+    with sqlite_write_lock(path):
         deadline = time.monotonic() + 20
         while not any(p.stat().st_size > 4096 for p in spill_dir.glob("*.bin")):
             assert time.monotonic() < deadline, "nothing spilled"
@@ -214,10 +222,6 @@ def test_server_killed_during_an_outage_replays_its_spill_at_restart(tmp_path: P
         time.sleep(2.0)
         kill_wall = time.time()
         srv.kill()
-    finally:
-        if locker is not None:
-            locker.execute("ROLLBACK")
-            locker.close()
     spilled = sum(p.stat().st_size for p in spill_dir.glob("*.bin"))
     assert spilled > 0
 
@@ -255,12 +259,9 @@ def test_an_estop_during_an_outage_survives_a_crash_of_the_server(tmp_path: Path
     srv = ServerProcess(tmp_path / "data").start()
     path = srv.data_dir / "polishcell.db"
     spill_dir = srv.data_dir / "spill"
-    locker: sqlite3.Connection | None = None
-    try:
-        with srv.client(timeout=30) as c:
-            run_id = start_regulating(c, "SN-ESTOP")
-            locker = sqlite3.connect(path, isolation_level=None)
-            locker.execute("BEGIN EXCLUSIVE")
+    with srv.client(timeout=30) as c:
+        run_id = start_regulating(c, "SN-ESTOP")
+        with sqlite_write_lock(path):
             estop_wall = time.time()
             assert c.post("/api/v1/control/estop").status_code == 202
             deadline = time.monotonic() + 20
@@ -268,11 +269,7 @@ def test_an_estop_during_an_outage_survives_a_crash_of_the_server(tmp_path: Path
                 assert time.monotonic() < deadline, "no event journal"
                 time.sleep(0.1)
             time.sleep(0.5)
-        srv.kill()
-    finally:
-        if locker is not None:
-            locker.execute("ROLLBACK")
-            locker.close()
+            srv.kill()
 
     srv.start()
     try:

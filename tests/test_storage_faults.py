@@ -889,18 +889,8 @@ def test_event_sink_keeps_events_and_their_times_through_an_outage(db: Database)
 
     run_id = new_run(db)
     host = _EventsOnly()
-    sink = EventSink(db, host, CellInfo(host, 0.03), "cell-1")  # type: ignore[arg-type]
-    if db.is_sqlite:
-        assert db.sqlite_path is not None
-        locker: Any = sqlite3.connect(db.sqlite_path, isolation_level=None)
-        locker.execute("BEGIN EXCLUSIVE")
-        sink.db = Database(str(db.url), busy_timeout_ms=100)
-    else:
-        pg_name = db.url.database
-        with db.engine.begin() as conn:
-            conn.execute(text(f'ALTER DATABASE "{pg_name}" '
-                              "SET default_transaction_read_only = on"))
-        sink.db = Database(db.url.render_as_string(hide_password=False))
+    outage = _Outage(db)
+    sink = EventSink(outage.db, host, CellInfo(host, 0.03), "cell-1")  # type: ignore[arg-type]
     t_emit = time.time()
     host.events.emit("stage", "stage 1 started", run_id=run_id, stage=1, status="started")
     host.events.emit("alarm_raised", "overforce", severity="fault", code="OVERFORCE",
@@ -909,13 +899,7 @@ def test_event_sink_keeps_events_and_their_times_through_an_outage(db: Database)
     sink.flush()
     assert sink.failing and sink.written == 0  # kept, not dropped
     time.sleep(1.0)
-    if db.is_sqlite:
-        locker.execute("ROLLBACK")
-        locker.close()
-    else:
-        with db.engine.begin() as conn:
-            conn.execute(text(f'ALTER DATABASE "{pg_name}" RESET default_transaction_read_only'))
-        # The sink's read-only session was dropped after its failure: the next one writes.
+    outage.end()  # PostgreSQL: the sink's read-only session was dropped after its failure
     sink.flush()
     assert not sink.failing and sink.written == 3
     with db.session() as s:
