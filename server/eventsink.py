@@ -22,7 +22,6 @@ import logging
 import threading
 from datetime import UTC, datetime
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 from sqlalchemy import select
@@ -60,19 +59,20 @@ def run_after(ev: Event, run: int | None) -> int | None:
 
 
 class EventSink:
+    """The daemon thread: reads the loop's ``EventLog`` from its cursor, stores each batch
+    in one transaction through an ``EventWriter``, journals a batch storage refuses."""
+
     def __init__(self, db: Database, host: ThreadHost | ProcessHost, info: CellInfo,
                  cell_id: str, poll_s: float = 0.1, journal_dir: Path | None = None) -> None:
         self.db = db
         self.journal = eventjournal.EventJournal(journal_dir) if journal_dir else None
         self.host = host
-        self.info = info
-        self.cell_id = cell_id
+        self.writer = EventWriter(cell_id, info)
         self.poll_s = poll_s
         self.cursor = host.events.last_seq
         self.written = 0
         self.errors = 0
         self.failing = False  # the last attempt failed on the database
-        self.current_run: int | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="event-sink", daemon=True)
 
@@ -92,14 +92,14 @@ class EventSink:
         pending = self.host.events.since(self.cursor)
         if not pending:
             return
-        run_before = self.current_run  # a failed batch must not leave its run context
+        run_before = self.writer.current_run  # a failed batch must not leave its run context
         try:
             with self.db.transaction() as s:
                 for ev in pending:
-                    self._write(s, ev)
+                    self.writer.write(s, ev)
         except Exception as exc:
             release_traceback(exc)  # frees the failed connection now (server.db.session)
-            self.current_run = run_before
+            self.writer.current_run = run_before
             if is_storage_error(exc):  # database unavailable: keep the cursor, retry
                 self.errors += 1
                 if not self.failing:
@@ -110,13 +110,13 @@ class EventSink:
                 return
             # One event is bad (e.g. refers to a run that does not exist): store the others.
             for i, ev in enumerate(pending):
-                run_before = self.current_run
+                run_before = self.writer.current_run
                 try:
                     with self.db.transaction() as s:
-                        self._write(s, ev)
+                        self.writer.write(s, ev)
                 except Exception as exc1:
                     release_traceback(exc1)
-                    self.current_run = run_before
+                    self.writer.current_run = run_before
                     self.errors += 1
                     if is_storage_error(exc1):
                         self.failing = True
@@ -137,10 +137,10 @@ class EventSink:
 
     def _journal(self, events: list[Event]) -> None:
         """Put events the database would not take on disk, each with the run the sink files
-        it under (``run_after``, the rule ``_write`` follows, without the database)."""
+        it under (``run_after``, the rule ``EventWriter.write`` follows, without the database)."""
         if self.journal is None:
             return
-        run = self.current_run
+        run = self.writer.current_run
         out = []
         for ev in events:
             out.append(eventjournal.JournaledEvent(ev, ev.data.get("run_id") or run))
@@ -151,7 +151,18 @@ class EventSink:
         if self.journal is not None:
             self.journal.stored(self.cursor)
 
-    def _write(self, s: Any, ev: Event) -> None:
+
+class EventWriter:
+    """Stores one loop event as its records, in a transaction the caller owns, and follows
+    the run that events without a run id are filed under (``run_after``). ``info`` (the
+    cell's status) gets the last fault's reason; replaying a journal passes none."""
+
+    def __init__(self, cell_id: str, info: CellInfo | None) -> None:
+        self.cell_id = cell_id
+        self.info = info
+        self.current_run: int | None = None
+
+    def write(self, s: Any, ev: Event) -> None:
         self._store(s, ev)
         self.current_run = run_after(ev, self.current_run)
 
@@ -160,10 +171,8 @@ class EventSink:
         run_id = d.get("run_id") or self.current_run
         at = datetime.fromtimestamp(ev.wall_time_s, UTC)  # when the loop emitted it
         if ev.kind == "state":
-            if d.get("state") in ("FAULT", "ESTOP"):
-                self.info.last_reason = d.get("reason", "")
-            elif d.get("state") == "IDLE":
-                self.info.last_reason = ""
+            if self.info is not None and d.get("state") in ("FAULT", "ESTOP", "IDLE"):
+                self.info.last_reason = d.get("reason", "") if d["state"] != "IDLE" else ""
             ev_repo.record_event(s, cell_id=self.cell_id, kind="state", message=ev.message,
                                  severity=ev.severity, data=d, run_id=run_id, time=at)
         elif ev.kind == "alarm_raised":
@@ -229,38 +238,30 @@ class EventSink:
 # -- replay at start-up ---------------------------------------------------------------------
 
 
-class _Replayer(EventSink):
-    """Writes journaled events as the sink would have, skipping those already stored (a
-    crash can come between a batch's commit and the journal's deletion)."""
-
-    def __init__(self, db: Database, cell_id: str) -> None:  # no host, no thread
-        self.db = db
-        self.cell_id = cell_id
-        self.current_run = None
-        self.info = SimpleNamespace(last_reason="")  # type: ignore[assignment]
-
-    def skip(self, s: Any, ev: Event, run_id: int | None) -> bool:
-        """Already stored, or nothing to store (a run's start: its row came from the API)."""
-        at = datetime.fromtimestamp(ev.wall_time_s, UTC)
-        if ev.kind == "run" and ev.message.endswith("started"):
-            return True
-        if ev.kind == "alarm_raised":
-            q = select(AlarmRecord.id).where(AlarmRecord.cell_id == self.cell_id,
-                                             AlarmRecord.code == ev.data.get("code", "UNKNOWN"),
-                                             AlarmRecord.raised_at == at)
-        elif ev.kind == "alarm_cleared" or (ev.kind == "command"
-                                            and ev.data.get("command") == "StartRun"):
-            return False  # clearing and ending an ended run are no-ops when done twice
-        elif ev.kind in ("run", "stage"):
-            q = select(EventRow.id).where(EventRow.cell_id == self.cell_id,
-                                          EventRow.kind == ev.kind,
-                                          EventRow.run_id == (ev.data.get("run_id") or run_id),
-                                          EventRow.time == at)
-        else:
-            q = select(EventRow.id).where(EventRow.cell_id == self.cell_id,
-                                          EventRow.kind == ev.kind, EventRow.time == at,
-                                          EventRow.message == ev.message)
-        return s.scalar(q.limit(1)) is not None
+def _already_stored(s: Any, cell_id: str, ev: Event, run_id: int | None) -> bool:
+    """Whether a journaled event is stored already (a crash can come between a batch's
+    commit and the journal's deletion), or has nothing to store (a run's start: its row
+    came from the API)."""
+    at = datetime.fromtimestamp(ev.wall_time_s, UTC)
+    if ev.kind == "run" and ev.message.endswith("started"):
+        return True
+    if ev.kind == "alarm_raised":
+        q = select(AlarmRecord.id).where(AlarmRecord.cell_id == cell_id,
+                                         AlarmRecord.code == ev.data.get("code", "UNKNOWN"),
+                                         AlarmRecord.raised_at == at)
+    elif ev.kind == "alarm_cleared" or (ev.kind == "command"
+                                        and ev.data.get("command") == "StartRun"):
+        return False  # clearing and ending an ended run are no-ops when done twice
+    elif ev.kind in ("run", "stage"):
+        q = select(EventRow.id).where(EventRow.cell_id == cell_id,
+                                      EventRow.kind == ev.kind,
+                                      EventRow.run_id == (ev.data.get("run_id") or run_id),
+                                      EventRow.time == at)
+    else:
+        q = select(EventRow.id).where(EventRow.cell_id == cell_id,
+                                      EventRow.kind == ev.kind, EventRow.time == at,
+                                      EventRow.message == ev.message)
+    return s.scalar(q.limit(1)) is not None
 
 
 def replay_event_journals(db: Database, directory: str | Path, *, cell_id: str) -> int:
@@ -271,17 +272,17 @@ def replay_event_journals(db: Database, directory: str | Path, *, cell_id: str) 
     real status and time. Returns the number of events written. If the database fails
     again, the file stays for the next start (logged)."""
     written = 0
-    rp = _Replayer(db, cell_id)
+    writer = EventWriter(cell_id, None)  # no status to update: the server is starting
     for path in eventjournal.list_journals(Path(directory)):
         events = list(eventjournal.read_journal(path))
         n = 0
         for je in events:
             try:
                 with db.transaction() as s:
-                    if rp.skip(s, je.event, je.run_id):
+                    if _already_stored(s, cell_id, je.event, je.run_id):
                         continue
-                    rp.current_run = je.run_id
-                    rp._write(s, je.event)
+                    writer.current_run = je.run_id
+                    writer.write(s, je.event)
             except Exception as exc:
                 release_traceback(exc)
                 if is_storage_error(exc):  # storage down again: the file stays for next time
