@@ -26,6 +26,7 @@ step (ramp off). Figures only, no assertions (tests/test_control_accuracy.py ass
     .venv/bin/python bench/bench_control.py --cycles 1      # one raster cycle per run (~4x faster)
     .venv/bin/python bench/bench_control.py --seeds 0 1 --masses 1.0 --configs tuned no-gc
     .venv/bin/python bench/bench_control.py --seeds 5 6 --configs tuned --feed-mm-min 900
+    .venv/bin/python bench/bench_control.py --configs tuned --period-ms 10
 
 Unpaced, two worker processes (this machine has two cores).
 """
@@ -58,10 +59,10 @@ METRICS = ("within_0_5n", "within_0_2n", "rms_error_n", "max_abs_error_n",
            "first_contact_overshoot_n")
 
 
-def _accuracy_job(job: tuple[str, int, float, int, float | None]) -> dict[str, Any]:
-    name, seed, mass, cycles, feed = job
+def _accuracy_job(job: tuple[str, int, float, int, float | None, float]) -> dict[str, Any]:
+    name, seed, mass, cycles, feed, period_ms = job
     opts = SimulateOptions(seed=seed, tool_mass_kg=mass, stage=1, cycles=cycles,
-                           feed_mm_min=feed, **CONFIGS[name])
+                           feed_mm_min=feed, period_ms=period_ms, **CONFIGS[name])
     r = run(opts)
     true = r["true_force"] or {}
     return {"config": name, "seed": seed, "mass": mass, "status": r["run_status"],
@@ -191,10 +192,12 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--feed-mm-min", type=float, default=None,
                     help="stage 1's feed (default the paper's 1200 mm/min)")
+    ap.add_argument("--period-ms", type=float, default=30.0,
+                    help="the loop's period (default the paper's 30 ms)")
     args = ap.parse_args()
 
     t0 = time.perf_counter()
-    jobs = [(c, s, m, args.cycles, args.feed_mm_min) for c in args.configs
+    jobs = [(c, s, m, args.cycles, args.feed_mm_min, args.period_ms) for c in args.configs
             for m in args.masses for s in args.seeds]
     steps = [(0, m, raw) for raw in (False, True) for m in args.masses]
     with Pool(args.workers, maxtasksperchild=4) as pool:
@@ -202,7 +205,8 @@ def main() -> None:
         step_rows = [] if args.no_step else pool.map(_step_job, steps, chunksize=1)
 
     feed = args.feed_mm_min or PAPER_STAGES[0].feed_mm_min
-    print(f"stage 1 at {feed:g} mm/min, {args.cycles} cycle(s) per run, seeds {args.seeds}, "
+    print(f"stage 1 at {feed:g} mm/min, loop period {args.period_ms:g} ms, "
+          f"{args.cycles} cycle(s) per run, seeds {args.seeds}, "
           f"tool masses "
           f"{args.masses} kg; steady samples per run: "
           f"{min(r['steady'] for r in rows)}..{max(r['steady'] for r in rows)}")

@@ -55,11 +55,13 @@ class LoopConfig:
     preload_s: float = 0.4
     approach_force_n: float = 0.3  # small force target while moving towards the part
     contact_threshold_n: float = 0.2  # compensated force above this means contact...
-    # ...for this many consecutive cycles. Out of contact the sensor reads the tool's
-    # inertia m_tool·a: a piston that breaks away and accelerates reads 0.1-0.25 N for a
-    # few cycles (longest for heavy tools) until the approach back-off below acts through
-    # the valves' ~0.1 s lag; 5 cycles (150 ms) outlast that, a real contact stays.
-    contact_confirm_cycles: int = 5
+    # ...for this long without a break. Out of contact the sensor reads the tool's inertia
+    # m_tool·a: a piston that breaks away and accelerates reads 0.1-0.25 N for up to ~0.1 s
+    # (longest for heavy tools) until the approach back-off below acts through the valves'
+    # ~0.1 s lag; 150 ms outlast that, a real contact stays. A time, not a cycle count:
+    # 5 cycles at 30 ms, and at 10 ms 5 cycles (50 ms) took a heavy tool's inertia for a
+    # contact (true first-contact overshoot up to 1.2 N, docs/control.md §8.7).
+    contact_confirm_s: float = 0.15
     # The approach starts this far below the net force that would hold the approach force
     # (feed-forward plus the integral learned in the last regulation), not at the retract
     # force: the piston stays on its stop, and the integral has ~1 N to climb, not ~7 N.
@@ -148,7 +150,7 @@ class ControlLoop:
         self._missed_pending = 0
         self._last_alloc = self.allocator.retract()
         self._retract_from = (self._last_alloc.p_rodless_mpa, self._last_alloc.p_rod_mpa)
-        self._contact_count = 0  # consecutive cycles above the contact threshold (APPROACH)
+        self._contact_s = 0.0  # APPROACH: time the reading has stayed above the threshold
         self._sliding = False  # APPROACH: the reading shows the piston moving (backed off)
         self._retract_recent: list[float] = []  # RETRACT: the last readings, for check_liftoff
         self._approach_init = False  # set when APPROACH starts: choose the start output
@@ -520,8 +522,10 @@ class ControlLoop:
                     self._tare.clear()
                 self._go(State.APPROACH, "preload done")
         elif st is State.APPROACH:
-            self._contact_count = self._contact_count + 1 if in_contact else 0
-            if self._contact_count >= max(1, cfg.contact_confirm_cycles):
+            self._contact_s = self._contact_s + cfg.period_s if in_contact else 0.0
+            # The first cycle above the threshold counts one period (5 cycles = 0.15 s at
+            # 30 ms); the tolerance keeps float sums from needing one cycle more.
+            if in_contact and self._contact_s >= cfg.contact_confirm_s - 1e-9:
                 self._ramp_from = max(cfg.approach_force_n, min(force, cfg.setpoint_n))
                 self._go(State.REGULATING, f"contact at {force:.2f} N")
             elif self._state_t >= sup.limits.approach_timeout_s:
@@ -559,7 +563,7 @@ class ControlLoop:
             # first control update of the approach then picks the real start (_approach_start).
             self.controller.reset(initial_output=self.allocator.retract().achieved_force_n)
             self._approach_init = True
-            self._contact_count = 0
+            self._contact_s = 0.0
             self._sliding = False
         sup.transition(new)
         self._state_t = 0.0

@@ -15,8 +15,10 @@ from control_helpers import engage, make_loop
 from control import commands as C
 from control.daq import create_backend
 from control.loop import ControlLoop, LoopConfig
+from control.robot import PathSpec
 from control.safety import State
 from control.sample import SampleRing
+from control.simulate import SimulateOptions, build_loop
 
 
 def test_setpoint_applies_exactly_at_the_next_cycle_boundary():
@@ -98,6 +100,28 @@ def test_enable_contacts_gently_and_retract_returns_to_idle():
     loop.run_for(2.0)
     assert loop.state is State.IDLE
     assert not loop.cell.sim.state().in_contact
+
+
+@pytest.mark.parametrize("period_ms", [30.0, 10.0])
+def test_contact_is_declared_on_the_part_whatever_the_period(period_ms: float) -> None:
+    """On the approach a breaking-away piston makes the sensor read the tool's inertia for
+    up to ~0.1 s; contact is confirmed after a time, not a count of cycles. Measured on
+    seed 4 with a 1.5 kg tool: confirmed after 5 cycles, at 10 ms the loop declared contact
+    with the pad still 6 mm from the part; now the pad is on the part at 30 and 10 ms."""
+    loop = build_loop(SimulateOptions(seed=4, tool_mass_kg=1.5, period_ms=period_ms))
+    sim = loop.cell.sim
+    loop.run_for(1.0)
+    loop.cell.robot.start_cycle(PathSpec())
+    loop.run_for(until=lambda lp: lp.cell.robot.pose().at_start, max_cycles=20000)
+    loop.submit(C.Enable())
+    loop.run_for(until=lambda lp: lp.state is State.REGULATING, max_cycles=30000)
+    assert loop.state is State.REGULATING
+    assert sim.state().in_contact, f"contact declared {sim.state().gap_mm:.1f} mm off the part"
+    peak = [0.0]
+    loop.on_cycle = lambda lp: peak.__setitem__(0, max(peak[0], float(sim.fn)))
+    loop.run_for(loop.config.ramp_s + 1.0)
+    assert loop.state is State.REGULATING
+    assert peak[0] <= loop.config.setpoint_n + 0.5  # the first-contact overshoot target
 
 
 def test_enable_is_refused_outside_idle():
