@@ -164,6 +164,39 @@ def test_websocket_hello_then_samples_at_loop_rate(server: ServerProcess):
     assert asyncio.run(bad()) == 1008
 
 
+def test_a_cell_configured_at_10_ms_streams_and_records_every_cycle(tmp_path: Path):
+    """``period_ms = 10`` (docs/control.md §8.7: what meets every accuracy target on the
+    hardest paths): the telemetry says so and carries ~100 rows a second, and a run's
+    stored samples are one per 10 ms cycle, none missing."""
+    srv = ServerProcess(tmp_path / "data", POLISHCELL_PERIOD_MS="10").start()
+    try:
+        ws_url = srv.url.replace("http", "ws") + "/api/v1/ws/telemetry"
+        hello, msgs = asyncio.run(_telemetry(ws_url, 2.0, srv.ws_headers))
+        assert hello["period_s"] == pytest.approx(0.01)
+        rows = [r for m in msgs if m["type"] == "samples" for r in m["rows"]]
+        assert len(rows) >= 150  # 2 s at 100 Hz, less start-up; at 30 ms it would be ~65
+        c = srv.client()
+        rid = c.post("/api/v1/recipes", json=SHORT_RECIPE).json()["id"]
+        run_id = c.post("/api/v1/runs", json={"recipe_id": rid, "part_serial": "SN-10MS"}
+                        ).json()["id"]
+        run = _wait_run(c, run_id, {"completed", "faulted", "stopped"}, timeout=120)
+        assert run["status"] == "completed", run
+        time.sleep(1.5)  # the recorder flushes at least every second
+        db = sqlite3.connect(srv.data_dir / "polishcell.db")
+        seq, t = np.array(db.execute("SELECT seq, t_s FROM samples WHERE run_id = ? "
+                                     "ORDER BY seq", (run_id,)).fetchall()).T
+        db.close()
+        assert len(seq) > 500
+        gaps = np.diff(seq)
+        # Every cycle stored; a period the loop missed (a shared machine) is a skipped seq
+        # number with no sample, and must stay rare.
+        assert (gaps >= 1).all() and (gaps > 1).sum() <= 0.01 * len(seq)
+        step = np.diff(t)[gaps == 1]
+        assert np.median(step) == pytest.approx(0.01, abs=1e-6)
+    finally:
+        srv.stop()
+
+
 def test_crash_mid_run_keeps_samples_and_marks_run_aborted(tmp_path: Path):
     srv = ServerProcess(tmp_path / "data").start()
     c = srv.client()
