@@ -77,6 +77,12 @@ class LoopConfig:
     # and it arrives at ~50 mm/s. Creeping in slides, it arrives at a few mm/s.
     approach_motion_n: float = 0.07
     approach_backoff_n: float = 0.3
+    # A slide has ended, and the next reading above ``approach_motion_n`` is a new one, only
+    # once the reading has stayed below half of it this long. Re-armed on a single reading,
+    # the sensor's noise (0.025 N) around a pad that rests on the part at ~0.05 N made one
+    # touch a string of back-offs (at 5 ms: the integral stepped down until the piston ran
+    # back onto its stop, docs/control.md §8.7).
+    approach_rearm_s: float = 0.09
     # While the robot feeds along the path (regulating, sequencer FEEDING) kp and k_u1 are
     # multiplied by this; otherwise (approach, contact ramp, settling, manual operation on
     # a still part) the preset runs as it is. Feeding, the path error keeps the piston in
@@ -152,6 +158,7 @@ class ControlLoop:
         self._retract_from = (self._last_alloc.p_rodless_mpa, self._last_alloc.p_rod_mpa)
         self._contact_s = 0.0  # APPROACH: time the reading has stayed above the threshold
         self._sliding = False  # APPROACH: the reading shows the piston moving (backed off)
+        self._still_s = 0.0  # APPROACH: time the reading has stayed below the re-arm level
         self._retract_recent: list[float] = []  # RETRACT: the last readings, for check_liftoff
         self._approach_init = False  # set when APPROACH starts: choose the start output
         self._bias_n: float | None = None  # integral term at the end of the last regulation
@@ -360,12 +367,15 @@ class ControlLoop:
                     # Accelerating (the reading is the tool's inertia) or touching: stop
                     # pushing harder until contact is confirmed or the reading falls back.
                     sat = 1
-                if force > cfg.approach_motion_n:
-                    if not self._sliding:
-                        self._sliding = True
-                        self.controller.pid.shift_integral(-cfg.approach_backoff_n)
-                elif force < 0.5 * cfg.approach_motion_n:
-                    self._sliding = False
+                if force > cfg.approach_motion_n and not self._sliding:
+                    self._sliding = True
+                    self.controller.pid.shift_integral(-cfg.approach_backoff_n)
+                if force < 0.5 * cfg.approach_motion_n:
+                    self._still_s += dt
+                    if self._still_s >= cfg.approach_rearm_s - 1e-9:
+                        self._sliding = False
+                else:
+                    self._still_s = 0.0
             out = self.controller.update(self._target, force, dt, feedforward_n=ff,
                                          saturated=sat)
             if progress >= 0.0:
@@ -565,6 +575,7 @@ class ControlLoop:
             self._approach_init = True
             self._contact_s = 0.0
             self._sliding = False
+            self._still_s = 0.0
         sup.transition(new)
         self._state_t = 0.0
         self._why = why

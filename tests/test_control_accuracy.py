@@ -98,15 +98,50 @@ def test_path_learning_improves_the_later_cycles_on_a_hard_path() -> None:
     assert on["true_force"]["rms_error_n"] < off["true_force"]["rms_error_n"]
 
 
+@pytest.fixture(scope="module")
+def hardest() -> dict[str, Any]:
+    """Seed 5 (the fastest path error of seeds 0-19), 1 kg, one cycle, at 30 ms."""
+    return _stage1(seed=5)
+
+
 @pytest.mark.slow
-def test_the_hardest_path_meets_the_targets_at_half_the_feed() -> None:
+def test_the_hardest_path_meets_the_targets_at_half_the_feed(hardest: dict[str, Any]) -> None:
     """What limits seed 5 is how fast its path error changes the pad compression (up to
     ~1.2 mm/s at the paper's 1200 mm/min, docs/control.md §8.6): at 600 mm/min the same
     path error drifts the force half as fast, and stage 1 meets ±0.2 N. Measured (one cycle,
     1 kg, true force): 90.2 % at 1200 mm/min, 97.5 % at 600."""
-    fast = _stage1(seed=5)
+    fast = hardest
     slow = _stage1(seed=5, feed_mm_min=600.0)
     assert fast["true_force"]["within_0_2n"] < 0.93
     _assert_targets(slow, "seed 5, 600 mm/min")
     # Twice the time over the same raster: the override reached the robot.
     assert slow["steady_samples"] > 1.8 * fast["steady_samples"]
+
+
+@pytest.mark.slow
+def test_a_10_ms_loop_holds_the_hardest_path_closer(hardest: dict[str, Any]) -> None:
+    """The other way to meet a fast path error: a shorter period sees each slip sooner and
+    answers it sooner (docs/control.md §8.7). Measured (seed 5, 1 kg, one cycle, true force
+    within ±0.2 N): 90.2 % at 30 ms, 93.1 % at 10 ms; over 4 cycles, with the path learning,
+    91.6 % and 95.8 %."""
+    at10 = _stage1(seed=5, period_ms=10.0)
+    assert at10["run_status"] == "completed", at10["run_reason"]
+    assert at10["loop"]["period_ms"] == pytest.approx(10.0)
+    assert at10["steady_samples"] > 2.8 * hardest["steady_samples"]  # same path, 3x the cycles
+    t10, t30 = at10["true_force"], hardest["true_force"]
+    assert t10["within_0_2n"] >= t30["within_0_2n"] + 0.015  # wide margin: stick-slip
+    assert t10["rms_error_n"] < t30["rms_error_n"]
+    assert t10["within_0_5n"] == 1.0 and t10["first_contact_overshoot_n"] <= 0.5
+
+
+@pytest.mark.slow
+def test_a_5_ms_loop_runs_the_hardest_path_without_a_fault() -> None:
+    """At 5 ms the approach of seed 5's second cycle faulted: the pad came to rest on the
+    part at ~0.05 N, the sensor's noise took the reading across the slide detector's two
+    levels every few cycles, each crossing backed the integral off again, and the piston
+    ran back onto its stop (its impact read 11.3 N: OVERFORCE). A slide now ends only after
+    the reading has stayed low for ``approach_rearm_s`` (docs/control.md §8.7)."""
+    r = _stage1(seed=5, period_ms=5.0, cycles=2)
+    assert r["run_status"] == "completed", r["run_reason"]
+    t = r["true_force"]
+    assert t["within_0_5n"] == 1.0 and t["first_contact_overshoot_n"] <= 0.5, t
