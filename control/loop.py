@@ -78,13 +78,13 @@ class LoopConfig:
     approach_motion_n: float = 0.07
     approach_backoff_n: float = 0.3
     # A slide has ended, and the next reading above ``approach_motion_n`` is a new one, only
-    # once the reading has stayed below half of it this long: one reading at 30 ms, as
-    # before, six at 5 ms. Re-armed on a single reading at 5 ms, the sensor's noise
+    # once the reading has stayed below half of it this long: one reading at 10-30 ms, as
+    # before, two at 5 ms. Re-armed on a single reading at 5 ms, the sensor's noise
     # (0.025 N) around a pad resting on the part at ~0.05 N made one touch a string of
-    # back-offs, until the piston ran back onto its stop (docs/control.md §8.7). 0.09 s
-    # changed the approaches at 30 ms and with them two first contacts of 120 to above
-    # 0.5 N, so it is the one period the paper's loop had.
-    approach_rearm_s: float = 0.03
+    # back-offs, until the piston ran back onto its stop (docs/control.md §8.7). Longer
+    # (0.03 / 0.09 s) changed the approaches at 10 / 30 ms for no gain: first contacts at
+    # 0.95 / 0.58 N in 240 / 120.
+    approach_rearm_s: float = 0.01
     # While the robot feeds along the path (regulating, sequencer FEEDING) kp and k_u1 are
     # multiplied by this; otherwise (approach, contact ramp, settling, manual operation on
     # a still part) the preset runs as it is. Feeding, the path error keeps the piston in

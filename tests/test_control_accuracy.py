@@ -10,7 +10,8 @@ same. Over 4 cycles, seeds 0-4 and 7-9 meet ±0.2 N at 0.5-1.5 kg (seed 2 at 0.5
 closest, 95.2 %); seed 5 (89.5-92.4 %) and seed 6 at 0.5 kg (94.5 %) do not, and five runs
 at 0.5 kg miss 100 % within ±0.5 N by a few samples in 36 000 (docs/control.md §8.5), which
 is why they are not asserted; at half the feed seed 5 meets them (asserted, marked slow:
-what limits it is the rate of its path error, §8.6). Without gravity compensation the true
+what limits it is the rate of its path error, §8.6), and a 10 ms loop holds it clearly
+closer than the 30 ms default (asserted, slow; §8.7). Without gravity compensation the true
 force must be clearly worse; without the drift friction compensation (control.friction)
 measurably worse; without the path learning (control.ilc) the later cycles over the part
 worse.
