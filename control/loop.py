@@ -82,8 +82,8 @@ class LoopConfig:
     # before, two at 5 ms. Re-armed on a single reading at 5 ms, the sensor's noise
     # (0.025 N) around a pad resting on the part at ~0.05 N made one touch a string of
     # back-offs, until the piston ran back onto its stop (docs/control.md §8.7). Longer
-    # (0.03 / 0.09 s) changed the approaches at 10 / 30 ms for no gain: first contacts at
-    # 0.95 / 0.58 N in 240 / 120.
+    # (0.03 / 0.09 s) changed the approaches at 10 / 30 ms for no gain: 1 / 2 of 60 runs
+    # then had a first contact above 0.5 N (0.95 N; 0.51 and 0.58 N).
     approach_rearm_s: float = 0.01
     # While the robot feeds along the path (regulating, sequencer FEEDING) kp and k_u1 are
     # multiplied by this; otherwise (approach, contact ramp, settling, manual operation on
