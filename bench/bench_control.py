@@ -73,10 +73,11 @@ def _accuracy_job(job: tuple[str, int, float, int, float | None, float]) -> dict
 
 
 def step_test(seed: int = 0, mass: float = 1.0, f0: float = 2.5, f1: float = 3.0,
-              hold_s: float = 7.0, raw: bool = False) -> dict[str, float]:
+              hold_s: float = 7.0, raw: bool = False, period_ms: float = 30.0
+              ) -> dict[str, float]:
     """Setpoint step f0 -> f1 while regulating on a still part; metrics of the true force
     over ``hold_s`` after the step (the loop's ramp is 2 s)."""
-    loop = build_loop(SimulateOptions(seed=seed, tool_mass_kg=mass))
+    loop = build_loop(SimulateOptions(seed=seed, tool_mass_kg=mass, period_ms=period_ms))
     loop.config.setpoint_n = f0
     loop.cell.robot.move_to(0.0, 0.0)  # the flat crown, 5° tilt, held still
     loop.run_for(2.0)
@@ -142,9 +143,10 @@ def hot_path_cost(n: int = 50000) -> tuple[float, float]:
     return float(np.percentile(times, 50) * 1e6), float(np.percentile(times, 99) * 1e6)
 
 
-def _step_job(job: tuple[int, float, bool]) -> dict[str, Any]:
-    seed, mass, raw = job
-    return {"seed": seed, "mass": mass, "raw": raw, **step_test(seed, mass, raw=raw)}
+def _step_job(job: tuple[int, float, bool, float]) -> dict[str, Any]:
+    seed, mass, raw, period_ms = job
+    return {"seed": seed, "mass": mass, "raw": raw,
+            **step_test(seed, mass, raw=raw, period_ms=period_ms)}
 
 
 def _fmt(v: Any, pct: bool = False) -> str:
@@ -199,7 +201,7 @@ def main() -> None:
     t0 = time.perf_counter()
     jobs = [(c, s, m, args.cycles, args.feed_mm_min, args.period_ms) for c in args.configs
             for m in args.masses for s in args.seeds]
-    steps = [(0, m, raw) for raw in (False, True) for m in args.masses]
+    steps = [(0, m, raw, args.period_ms) for raw in (False, True) for m in args.masses]
     with Pool(args.workers, maxtasksperchild=4) as pool:
         rows = pool.map(_accuracy_job, jobs, chunksize=1)
         step_rows = [] if args.no_step else pool.map(_step_job, steps, chunksize=1)

@@ -1,7 +1,8 @@
 """Server under load: 50 WebSocket clients and 20 REST requests/s against a real server on
 loopback, for both loop hostings (thread, process).
 
-Run: ``.venv/bin/python bench/bench_server_load.py [--seconds 60] [--clients 50]``.
+Run: ``.venv/bin/python bench/bench_server_load.py [--seconds 60] [--clients 50]
+[--period-ms 30] [--hostings thread process]``.
 Prints, per hosting: the loop's wake-up lateness p50/p99/max over the run (from the
 recorded samples), missed periods, sample→client latency p50/p99 (sample wall time to
 receipt), messages received, server CPU (utime+stime of the server process / wall time).
@@ -62,9 +63,10 @@ async def _rest(url: str, end: float, rate: float, codes: list[int],
             await asyncio.sleep(max(0.0, nxt - time.time()))
 
 
-def run(hosting: str, seconds: float, clients: int) -> str:
+def run(hosting: str, seconds: float, clients: int, period_ms: int = 30) -> str:
     with tempfile.TemporaryDirectory() as tmp:
-        srv = ServerProcess(Path(tmp), POLISHCELL_LOOP_HOSTING=hosting).start()
+        srv = ServerProcess(Path(tmp), POLISHCELL_LOOP_HOSTING=hosting,
+                            POLISHCELL_PERIOD_MS=str(period_ms)).start()
         try:
             time.sleep(2.0)
             assert srv.proc is not None
@@ -87,7 +89,7 @@ def run(hosting: str, seconds: float, clients: int) -> str:
         finally:
             srv.stop()
     la = np.array(lat) * 1e3
-    return (f"{hosting:7s}: loop lateness p50 {st['lateness_p50_ms']:.3f} p99 "
+    return (f"{hosting:7s} {period_ms:2d} ms: loop lateness p50 {st['lateness_p50_ms']:.3f} p99 "
             f"{st['lateness_p99_ms']:.3f} max {st['lateness_max_ms']:.3f} ms, missed "
             f"{st['overruns']} | sample->client p50 {np.percentile(la, 50):.1f} p99 "
             f"{np.percentile(la, 99):.1f} ms | {sum(counts)} msgs to {len(counts)} clients "
@@ -99,10 +101,15 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--clients", type=int, default=50)
+    ap.add_argument("--period-ms", type=int, nargs="+", default=[30],
+                    help="loop periods to run, one server each (default the paper's 30)")
+    ap.add_argument("--hostings", nargs="+", default=["thread", "process"],
+                    choices=["thread", "process"])
     a = ap.parse_args()
     print(f"{a.clients} WebSocket clients + 20 REST req/s for {a.seconds:.0f} s, loopback")
-    for hosting in ("thread", "process"):
-        print(run(hosting, a.seconds, a.clients))
+    for period in a.period_ms:
+        for hosting in a.hostings:
+            print(run(hosting, a.seconds, a.clients, period), flush=True)
 
 
 if __name__ == "__main__":
