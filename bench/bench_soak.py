@@ -99,7 +99,7 @@ class ClientStats:
     messages: int = 0
     samples: int = 0
     dropped: int = 0  # the hub's "dropped" counts received
-    disconnects_slow: int = 0  # closed with 4008
+    disconnects_slow: int = 0  # closed with 4008, or reset without a close frame
     reconnects: int = 0
     errors: list[str] = field(default_factory=list)
 
@@ -181,8 +181,10 @@ async def ws_client(srv: ServerProcess, sh: Shared, st: ClientStats, record: boo
                 idx = (names.index("wall_time_s"), names.index("seq"), names.index("run_id"))
                 await _read(ws, sh, st, idx, record)
         except websockets.ConnectionClosed as exc:
-            # A slow client's 4008 close frame sits behind its backlog: the server gives
-            # up waiting for the close handshake and drops the TCP connection (no frame).
+            # A slow client's close frame would sit behind its backlog, so the server resets
+            # the connection instead (server/wsproto.py): no frame, just the end of the
+            # stream, which this client reaches only after the ~30 messages its library
+            # had already buffered (a minute at the trickle's pace).
             if (exc.rcvd is not None and exc.rcvd.code == CLOSE_TOO_SLOW) or \
                     (slow and exc.rcvd is None):
                 st.disconnects_slow += 1

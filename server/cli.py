@@ -74,6 +74,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from server.app import create_app
     from server.malloc import limit_arenas
     from server.security import StartupRefused, check_startup
+    from server.wsproto import CuttingWebSocketProtocol
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
                                    ("viewer_port", args.viewer_port)) if v is not None}
@@ -94,7 +95,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         limit_arenas(2)  # before uvicorn starts its threads (server/malloc.py)
     app = create_app(settings)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                ws_max_size=64 * 1024, proxy_headers=True,
+                ws=CuttingWebSocketProtocol, ws_max_size=64 * 1024,
+                ws_ping_interval=settings.ws_ping_interval_s,
+                ws_ping_timeout=settings.ws_ping_timeout_s, proxy_headers=True,
                 forwarded_allow_ips=settings.forwarded_allow_ips)
     return 0
 

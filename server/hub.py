@@ -4,7 +4,10 @@ Every tick (one loop period) the hub reads the new samples, encodes them ONCE wi
 and hands the same string to every client's bounded queue. A slow client never slows the
 loop (the loop never sees the hub) nor other clients: its queue drops the oldest message,
 counts the drop and tells the client in a ``dropped`` message before its next samples; a
-client that stays backlogged for ``max_backlog_s`` is disconnected (close code 4008).
+client that stays backlogged for ``max_backlog_s`` is disconnected (close code 4008). Most
+of a slow client's backlog sits in socket buffers below the hub, where the hub cannot see
+it; a client that far behind misses the keepalive ping and is reset (server/wsproto.py),
+and the hub counts that as a slow disconnect too.
 
 Message schema (version ``SCHEMA_VERSION``), all JSON text frames:
   {"type":"hello","schema":1,"fields":[...SAMPLE_NAMES],"period_s":0.03,"status":{...}}
@@ -30,6 +33,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from control.events import Event, EventLog
 from control.sample import SAMPLE_NAMES, SampleRing
+from server.wsproto import KEEPALIVE_CUT
 
 SCHEMA_VERSION = 1
 CLOSE_TOO_SLOW = 4008
@@ -162,11 +166,15 @@ class TelemetryHub:
                     await ws.send_text(client.queue.popleft())
                     self.messages_sent += 1
         except (WebSocketDisconnect, RuntimeError, OSError):
-            pass
+            # The connection went away under a send; let the receiver read why.
+            await asyncio.wait([receiver], timeout=1.0)
         finally:
             self.clients.discard(client)
             self._dropped_gone += client.dropped_total
             receiver.cancel()
+            if receiver.done() and not receiver.cancelled() and \
+                    receiver.result() == KEEPALIVE_CUT:
+                self.disconnected_slow += 1  # too far behind to answer a ping: reset
 
     def stats(self) -> dict[str, int]:
         """The ``telemetry`` block of ``/api/v1/status``: what slow clients cost them."""
@@ -175,15 +183,16 @@ class TelemetryHub:
                                                              for c in self.clients),
                 "slow_disconnects": self.disconnected_slow}
 
-    async def _drain_incoming(self, ws: WebSocket) -> None:
-        """Clients have nothing to tell us; read (and bound) what they send until they leave."""
+    async def _drain_incoming(self, ws: WebSocket) -> tuple[int, str] | None:
+        """Clients have nothing to tell us; read (and bound) what they send until they leave.
+        Returns the disconnect's (code, reason)."""
         try:
             while True:
                 msg = await ws.receive()
                 if msg["type"] == "websocket.disconnect":
-                    return
+                    return (msg.get("code", 1005), msg.get("reason") or "")
         except Exception:
-            return
+            return None
         finally:
             # Wake the sender so it notices the client is gone.
             for c in self.clients:

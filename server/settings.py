@@ -86,6 +86,11 @@ class Settings(BaseSettings):
     viewer_enabled: bool = True
     ws_queue_max: int = Field(default=256, ge=1, le=100_000)
     ws_max_backlog_s: float = Field(default=5.0, gt=0, le=600)
+    # WebSocket keepalive: a ping every interval; a client that has not answered within the
+    # timeout (its link stalled, or it reads too slowly to reach the ping) is reset rather
+    # than left reading an ever older backlog, and reconnects (server/wsproto.py).
+    ws_ping_interval_s: float = Field(default=10.0, gt=0, le=600)
+    ws_ping_timeout_s: float = Field(default=20.0, gt=0, le=600)
     # Proxies whose X-Forwarded-For/-Proto uvicorn believes (comma-separated IPs or "*").
     forwarded_allow_ips: str = Field(default="127.0.0.1", min_length=1)
 

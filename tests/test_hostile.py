@@ -4,7 +4,8 @@
   phases, bounded): no 5xx, no response that breaks its documented schema.
 - Malformed WebSocket traffic from a raw socket client (garbage, binary, > 64 KiB, invalid
   UTF-8, a frame announcing 2^63 bytes, protocol violations): the server closes that client
-  cleanly, stays up, and the loop and the other clients do not notice.
+  cleanly, stays up, and the loop and the other clients do not notice. A client that stops
+  reading is reset once it misses the keepalive ping, not left behind its backlog.
 - Huge query ranges, non-finite numbers, extreme dates, unicode and SQL-looking strings:
   a clear 4xx (or a correct answer), and nothing changed in the database.
 - Recipe import/export: round trip, several at once, and all-or-nothing with errors naming
@@ -21,6 +22,7 @@ import itertools
 import json
 import os
 import shutil
+import socket
 import struct
 import subprocess
 import sys
@@ -335,6 +337,72 @@ def test_many_connect_disconnect_cycles_leak_no_connection(
         time.sleep(0.2)
     assert _open_sockets(server.proc.pid) <= sockets_before + 2
 
+
+
+def _stalled_client(server: ServerProcess) -> socket.socket:
+    """A telemetry client on a 4 KiB receive buffer that, after the handshake, reads nothing:
+    a stalled link, or a client too slow to ever reach the server's ping."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.settimeout(10)
+    s.connect(("127.0.0.1", server.port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    s.sendall((f"GET /api/v1/ws/telemetry HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
+               "Upgrade: websocket\r\nConnection: Upgrade\r\n"
+               f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+               f"Authorization: {server.ws_headers['Authorization']}\r\n\r\n").encode())
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += s.recv(1)
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return s
+
+
+def test_a_client_that_stops_reading_is_reset_not_left_behind_its_backlog(
+        tmp_path: Path) -> None:
+    """A stalled client cannot answer the keepalive ping, and a graceful close would wait
+    behind the samples it has not read: the server resets it instead (server/wsproto.py),
+    so its next read fails at once rather than showing minutes-old samples as live, the
+    server frees the connection and counts it, and a well-behaved client is not touched."""
+    srv = ServerProcess(tmp_path / "data", POLISHCELL_WS_PING_INTERVAL_S="0.5",
+                        POLISHCELL_WS_PING_TIMEOUT_S="1").start(timeout=90)
+    try:
+        assert srv.proc is not None
+        sockets_before = _open_sockets(srv.proc.pid)
+        with srv.client() as api:
+            stalled = _stalled_client(srv)
+
+            async def main() -> list[int]:
+                return await _watch(srv, 6.0)  # answers the pings while it reads
+
+            seqs = asyncio.run(main())  # the stalled client reads nothing for these 6 s
+            received, ending = 0, "timeout"
+            try:
+                while received < 10_000_000:
+                    chunk = stalled.recv(65536)
+                    if not chunk:
+                        ending = "fin"
+                        break
+                    received += len(chunk)
+            except ConnectionResetError:
+                ending = "reset"
+            except TimeoutError:
+                pass
+            finally:
+                stalled.close()
+            # ~200 samples messages were queued for it: it gets the reset, not the backlog.
+            assert ending == "reset", (ending, received)
+            assert received < 64 * 1024, received
+            tele = api.get("/api/v1/status").json()["telemetry"]
+            assert tele["slow_disconnects"] == 1 and tele["clients"] == 0, tele
+            assert len(seqs) > 150 and seqs == sorted(set(seqs)), len(seqs)
+            deadline = time.monotonic() + 10
+            while _open_sockets(srv.proc.pid) > sockets_before + 2 and \
+                    time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert _open_sockets(srv.proc.pid) <= sockets_before + 2
+    finally:
+        srv.stop()
 
 # -- query ranges, numbers, dates ---------------------------------------------------------------
 

@@ -216,11 +216,17 @@ def test_load_soak(tmp_path: Path) -> None:
     assert rep.lateness_p99_ms < 5.0 and rep.missed_periods <= 3
     assert rep.latency_p99_ms < 1000.0  # includes this (busy) client process's own delays
     assert rep.fast_dropped == 0  # the slow clients cost nobody else a message
-    # The trickling clients are cut off within the minute (by the WebSocket keepalive: a
-    # client that reads that slowly cannot answer the server's pings in time) and they see
-    # it; the server's own counters (GET /status telemetry) say what the hub dropped, and a
-    # client can never have been told of more drops than the hub made.
-    assert sum(c["disconnects_slow"] for c in rep.slow) >= 1
+    # The server cuts every trickling client (3 of the 5 slow ones) within the minute: one
+    # that reads one message every 2 s is too far behind to answer the keepalive ping in
+    # time (10 s interval, 20 s timeout), and is reset (tests/test_hostile.py shows the
+    # client then learns it at its next read). The server's own counters (GET /status
+    # telemetry) say so and what the hub dropped; a client can never have been told of
+    # more drops than the hub made. A client that only pauses (10 s, then catches up) is
+    # not cut.
+    trickles = sum(1 for c in rep.slow if c["kind"] == "trickle")
+    assert rep.hub_slow_disconnects >= trickles, (rep.hub_slow_disconnects, rep.slow)
+    assert all(c["disconnects_slow"] == 0 and not c["errors"]
+               for c in rep.slow if c["kind"] == "burst"), rep.slow
     assert rep.hub_dropped_messages >= sum(c["dropped"] for c in rep.slow)
     # Memory: the < 5 % growth target is a benchmark figure (bench/bench_soak.py, 10 min,
     # docs/reliability.md); here only what no allocator noise explains, a real leak.
