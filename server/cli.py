@@ -74,7 +74,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from server.app import create_app
     from server.malloc import limit_arenas
     from server.security import StartupRefused, check_startup
-    from server.wsproto import CuttingWebSocketProtocol
+    from server.wsproto import protocol_class
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
                                    ("viewer_port", args.viewer_port)) if v is not None}
@@ -95,7 +95,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         limit_arenas(2)  # before uvicorn starts its threads (server/malloc.py)
     app = create_app(settings)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                ws=CuttingWebSocketProtocol, ws_max_size=64 * 1024,
+                ws=protocol_class(settings.ws_send_buffer_kib * 1024), ws_max_size=64 * 1024,
                 ws_ping_interval=settings.ws_ping_interval_s,
                 ws_ping_timeout=settings.ws_ping_timeout_s, proxy_headers=True,
                 forwarded_allow_ips=settings.forwarded_allow_ips)

@@ -4,10 +4,11 @@ Every tick (one loop period) the hub reads the new samples, encodes them ONCE wi
 and hands the same string to every client's bounded queue. A slow client never slows the
 loop (the loop never sees the hub) nor other clients: its queue drops the oldest message,
 counts the drop and tells the client in a ``dropped`` message before its next samples; a
-client that stays backlogged for ``max_backlog_s`` is disconnected (close code 4008). Most
-of a slow client's backlog sits in socket buffers below the hub, where the hub cannot see
-it; a client that far behind misses the keepalive ping and is reset (server/wsproto.py),
-and the hub counts that as a slow disconnect too.
+client that stays backlogged for ``max_backlog_s`` is disconnected (close code 4008; a reset
+when it has stopped reading, server/wsproto.py). Its backlog first fills the connection's
+bounded socket buffers (~20 s of full-rate samples) before it reaches this queue; a client
+that far behind usually misses the keepalive ping first and is reset by the protocol, which
+the hub counts as a slow disconnect too.
 
 Message schema (version ``SCHEMA_VERSION``), all JSON text frames:
   {"type":"hello","schema":1,"fields":[...SAMPLE_NAMES],"period_s":0.03,"status":{...}}
@@ -62,7 +63,7 @@ class Client:
     dropped_total: int = 0
     backlog_since: float | None = None
     next_due: float = 0.0
-    closed: bool = False
+    too_slow: asyncio.Event = field(default_factory=asyncio.Event)  # set by the hub's tick
 
     def offer(self, msg: str, now: float) -> None:
         if len(self.queue) >= self.max_queue:
@@ -143,8 +144,7 @@ class TelemetryHub:
             c.dropped = 0
         c.offer(msg, now)
         if c.backlog_since is not None and now - c.backlog_since > self.max_backlog_s:
-            c.closed = True
-            c.wake.set()
+            c.too_slow.set()
 
     async def serve(self, ws: WebSocket, hz: float | None) -> None:
         """Run one accepted client until it leaves or is dropped for being too slow."""
@@ -154,27 +154,40 @@ class TelemetryHub:
         await ws.send_text(orjson.dumps(hello).decode())
         self.clients.add(client)
         receiver = asyncio.create_task(self._drain_incoming(ws))
+        pump = asyncio.create_task(self._pump(client))
+        slow = asyncio.create_task(client.too_slow.wait())
         try:
-            while not receiver.done():
-                await client.wake.wait()
-                client.wake.clear()
-                if client.closed:
-                    self.disconnected_slow += 1
+            await asyncio.wait({receiver, pump, slow}, return_when=asyncio.FIRST_COMPLETED)
+            if client.too_slow.is_set() and not receiver.done():
+                # The pump may be stuck in a send the peer's backlog holds up; drop it (a
+                # send blocks before it writes anything) and close: the protocol resets a
+                # connection whose transport is paused (server/wsproto.py).
+                pump.cancel()
+                await asyncio.gather(pump, return_exceptions=True)
+                self.disconnected_slow += 1
+                with contextlib.suppress(WebSocketDisconnect, RuntimeError, OSError):
                     await ws.close(CLOSE_TOO_SLOW, "client too slow: sustained backlog")
-                    return
-                while client.queue:
-                    await ws.send_text(client.queue.popleft())
-                    self.messages_sent += 1
-        except (WebSocketDisconnect, RuntimeError, OSError):
-            # The connection went away under a send; let the receiver read why.
-            await asyncio.wait([receiver], timeout=1.0)
+            elif pump.done():
+                # A send failed: the connection went away; let the receiver read why.
+                await asyncio.wait([receiver], timeout=1.0)
         finally:
             self.clients.discard(client)
             self._dropped_gone += client.dropped_total
-            receiver.cancel()
+            for task in (pump, slow, receiver):
+                task.cancel()
             if receiver.done() and not receiver.cancelled() and \
                     receiver.result() == KEEPALIVE_CUT:
                 self.disconnected_slow += 1  # too far behind to answer a ping: reset
+
+    async def _pump(self, client: Client) -> None:
+        """Send the client's queue, oldest first, as fast as it takes it."""
+        with contextlib.suppress(WebSocketDisconnect, RuntimeError, OSError):
+            while True:
+                await client.wake.wait()
+                client.wake.clear()
+                while client.queue:
+                    await client.ws.send_text(client.queue.popleft())
+                    self.messages_sent += 1
 
     def stats(self) -> dict[str, int]:
         """The ``telemetry`` block of ``/api/v1/status``: what slow clients cost them."""
@@ -193,8 +206,3 @@ class TelemetryHub:
                     return (msg.get("code", 1005), msg.get("reason") or "")
         except Exception:
             return None
-        finally:
-            # Wake the sender so it notices the client is gone.
-            for c in self.clients:
-                if c.ws is ws:
-                    c.wake.set()

@@ -91,6 +91,10 @@ class Settings(BaseSettings):
     # than left reading an ever older backlog, and reconnects (server/wsproto.py).
     ws_ping_interval_s: float = Field(default=10.0, gt=0, le=600)
     ws_ping_timeout_s: float = Field(default=20.0, gt=0, le=600)
+    # Kernel send buffer per WebSocket connection (Linux doubles it). Bounds what a client
+    # that stops reading holds in memory and lets its backlog reach the hub's queue within
+    # seconds (~20 s of full-rate samples at the default); 0 leaves it to the kernel.
+    ws_send_buffer_kib: int = Field(default=64, ge=0, le=16 * 1024)
     # Proxies whose X-Forwarded-For/-Proto uvicorn believes (comma-separated IPs or "*").
     forwarded_allow_ips: str = Field(default="127.0.0.1", min_length=1)
 

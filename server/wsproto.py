@@ -12,7 +12,15 @@ So on the two paths that mean "the peer is not keeping up" (no pong within
 ``ws_ping_timeout``; no reply to our close frame within the close timeout) this protocol
 resets the connection instead: SO_LINGER 0 and ``abort()`` send a TCP RST, which overtakes
 the backlog, so the client's next read fails at once and it reconnects to live data. The app
-hears ``websocket.disconnect`` with ``KEEPALIVE_CUT`` so the hub can count the cut.
+hears ``websocket.disconnect`` with ``KEEPALIVE_CUT`` so the hub can count the cut. When
+the app closes a connection whose transport is already paused (the peer has stopped
+reading: the hub's "too slow" close), the close frame could not even be queued usefully, so
+the connection is reset at once.
+
+Each connection's kernel send buffer is also bounded (``send_buffer_bytes``; Linux would
+otherwise let it grow to megabytes for a peer that does not read): it bounds what a stalled
+client costs in memory, and lets the backpressure reach the hub within seconds, where its
+drop-oldest queue and ``dropped`` notices can act.
 """
 
 from __future__ import annotations
@@ -34,7 +42,16 @@ if not callable(getattr(WebSocketsSansIOProtocol, "keepalive_timeout", None)):
 
 class CuttingWebSocketProtocol(WebSocketsSansIOProtocol):
     """``WebSocketsSansIOProtocol`` that resets, rather than waits on, a peer that stopped
-    reading. Passed to uvicorn as ``ws=`` (server/cli.py)."""
+    reading. Passed to uvicorn as ``ws=`` (server/cli.py, through ``protocol_class``)."""
+
+    send_buffer_bytes: int | None = None  # SO_SNDBUF for each connection; None: the kernel's
+
+    def connection_made(self, transport: Any) -> None:
+        super().connection_made(transport)
+        sock = transport.get_extra_info("socket")
+        if self.send_buffer_bytes and sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.send_buffer_bytes)
 
     def keepalive_timeout(self) -> None:
         if self.close_sent or self.transport.is_closing():
@@ -45,6 +62,17 @@ class CuttingWebSocketProtocol(WebSocketsSansIOProtocol):
         self._reset()
 
     async def send(self, message: Any) -> None:
+        if (message["type"] == "websocket.close" and self.handshake_complete
+                and self.initial_response is None and not self.close_sent
+                and not self.writable.is_set() and not self.transport.is_closing()):
+            # The transport is paused: the peer has not read what is queued already, and a
+            # close frame would wait behind it (uvicorn's own send would wait to queue it).
+            self.close_sent = True
+            self.queue.put_nowait({"type": "websocket.disconnect",
+                                   "code": message.get("code", 1000),
+                                   "reason": message.get("reason") or ""})
+            self._reset()
+            return
         await super().send(message)
         if message["type"] == "websocket.close" and self.close_timer is not None:
             # The close frame is queued behind whatever the peer has not read yet; if the
@@ -61,3 +89,10 @@ class CuttingWebSocketProtocol(WebSocketsSansIOProtocol):
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
         self.transport.abort()
+
+
+def protocol_class(send_buffer_bytes: int | None) -> type[CuttingWebSocketProtocol]:
+    """The protocol class for uvicorn's ``ws=``, with this send-buffer bound (uvicorn makes
+    the instances itself, so the setting travels as a class attribute)."""
+    return type("CuttingWebSocketProtocol", (CuttingWebSocketProtocol,),
+                {"send_buffer_bytes": send_buffer_bytes})

@@ -35,7 +35,7 @@ import httpx
 import orjson
 import pytest
 import websockets
-from server_proc import ServerProcess, quick_stage
+from server_proc import ServerProcess, eventually, quick_stage
 
 STAGE = {"abrasive": {"kind": "grit", "grit": 400, "material": "SiC paper"}, "cycles": 1,
          "feed_mm_min": 1200, "spindle_rpm": 2000, "force_n": 2.5, "force_tolerance_n": 0.5,
@@ -358,14 +358,25 @@ def _stalled_client(server: ServerProcess) -> socket.socket:
     return s
 
 
+STALL_CASES = {
+    # No pong within 1 s: reset by the keepalive (counted, nothing dropped by the hub).
+    "keepalive": {"POLISHCELL_WS_PING_INTERVAL_S": "0.5", "POLISHCELL_WS_PING_TIMEOUT_S": "1"},
+    # Keepalive out of the way: the bounded send buffer fills, the hub's queue (8) drops
+    # the oldest, and after 0.5 s of that the hub closes it (4008): a reset, as it cannot
+    # read a close frame either.
+    "hub backlog": {"POLISHCELL_WS_PING_INTERVAL_S": "600", "POLISHCELL_WS_SEND_BUFFER_KIB": "8",
+                    "POLISHCELL_WS_QUEUE_MAX": "8", "POLISHCELL_WS_MAX_BACKLOG_S": "0.5"},
+}
+
+
+@pytest.mark.parametrize("case", list(STALL_CASES))
 def test_a_client_that_stops_reading_is_reset_not_left_behind_its_backlog(
-        tmp_path: Path) -> None:
-    """A stalled client cannot answer the keepalive ping, and a graceful close would wait
-    behind the samples it has not read: the server resets it instead (server/wsproto.py),
-    so its next read fails at once rather than showing minutes-old samples as live, the
-    server frees the connection and counts it, and a well-behaved client is not touched."""
-    srv = ServerProcess(tmp_path / "data", POLISHCELL_WS_PING_INTERVAL_S="0.5",
-                        POLISHCELL_WS_PING_TIMEOUT_S="1").start(timeout=90)
+        tmp_path: Path, case: str) -> None:
+    """A stalled client cannot answer the keepalive ping, nor read a close frame queued
+    behind the samples it has not read: the server resets it (server/wsproto.py), so its
+    next read fails at once rather than showing old samples as live, the server frees the
+    connection and counts it, and a well-behaved client is not touched."""
+    srv = ServerProcess(tmp_path / "data", **STALL_CASES[case]).start(timeout=90)
     try:
         assert srv.proc is not None
         sockets_before = _open_sockets(srv.proc.pid)
@@ -375,7 +386,9 @@ def test_a_client_that_stops_reading_is_reset_not_left_behind_its_backlog(
             async def main() -> list[int]:
                 return await _watch(srv, 6.0)  # answers the pings while it reads
 
-            seqs = asyncio.run(main())  # the stalled client reads nothing for these 6 s
+            seqs = asyncio.run(main())  # the stalled client reads nothing meanwhile
+            tele = eventually(lambda: (t := api.get("/api/v1/status").json()["telemetry"])
+                              ["slow_disconnects"] and t, 30, "the stalled client cut")
             received, ending = 0, "timeout"
             try:
                 while received < 10_000_000:
@@ -390,11 +403,12 @@ def test_a_client_that_stops_reading_is_reset_not_left_behind_its_backlog(
                 pass
             finally:
                 stalled.close()
-            # ~200 samples messages were queued for it: it gets the reset, not the backlog.
+            # Hundreds of samples messages were queued for it: it gets the reset, not them.
             assert ending == "reset", (ending, received)
             assert received < 64 * 1024, received
-            tele = api.get("/api/v1/status").json()["telemetry"]
-            assert tele["slow_disconnects"] == 1 and tele["clients"] == 0, tele
+            assert tele["slow_disconnects"] == 1, tele
+            if case == "hub backlog":
+                assert tele["dropped_messages"] > 0, tele
             assert len(seqs) > 150 and seqs == sorted(set(seqs)), len(seqs)
             deadline = time.monotonic() + 10
             while _open_sockets(srv.proc.pid) > sockets_before + 2 and \
@@ -403,6 +417,7 @@ def test_a_client_that_stops_reading_is_reset_not_left_behind_its_backlog(
             assert _open_sockets(srv.proc.pid) <= sockets_before + 2
     finally:
         srv.stop()
+
 
 # -- query ranges, numbers, dates ---------------------------------------------------------------
 
