@@ -48,18 +48,14 @@ class CuttingWebSocketProtocol(WebSocketsSansIOProtocol):
 
     def connection_made(self, transport: Any) -> None:
         super().connection_made(transport)
-        sock = transport.get_extra_info("socket")
-        if self.send_buffer_bytes and sock is not None:
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.send_buffer_bytes)
+        if self.send_buffer_bytes:
+            self._sockopt(socket.SO_SNDBUF, self.send_buffer_bytes)
 
     def keepalive_timeout(self) -> None:
         if self.close_sent or self.transport.is_closing():
             return super().keepalive_timeout()
         super().keepalive_timeout()  # queues the 1011 close frame (it will not get through)
-        code, reason = KEEPALIVE_CUT
-        self.queue.put_nowait({"type": "websocket.disconnect", "code": code, "reason": reason})
-        self._reset()
+        self._reset(tell_app=KEEPALIVE_CUT)
 
     async def send(self, message: Any) -> None:
         if (message["type"] == "websocket.close" and self.handshake_complete
@@ -68,10 +64,7 @@ class CuttingWebSocketProtocol(WebSocketsSansIOProtocol):
             # The transport is paused: the peer has not read what is queued already, and a
             # close frame would wait behind it (uvicorn's own send would wait to queue it).
             self.close_sent = True
-            self.queue.put_nowait({"type": "websocket.disconnect",
-                                   "code": message.get("code", 1000),
-                                   "reason": message.get("reason") or ""})
-            self._reset()
+            self._reset(tell_app=(message.get("code", 1000), message.get("reason") or ""))
             return
         await super().send(message)
         if message["type"] == "websocket.close" and self.close_timer is not None:
@@ -80,15 +73,24 @@ class CuttingWebSocketProtocol(WebSocketsSansIOProtocol):
             self.close_timer.cancel()
             self.close_timer = self.loop.call_later(self.close_timeout, self._reset)
 
-    def _reset(self) -> None:
+    def _reset(self, tell_app: tuple[int, str] | None = None) -> None:
+        """Reset the connection. ``tell_app``: the (code, reason) the app's next receive
+        gets, ahead of the plain 1005 that uvicorn's connection_lost adds."""
         self.close_timer = None
+        if tell_app is not None:
+            code, reason = tell_app
+            self.queue.put_nowait({"type": "websocket.disconnect", "code": code,
+                                   "reason": reason})
+        # Linger 0: close() discards the unsent buffer and sends RST instead of a FIN that
+        # would wait behind it.
+        self._sockopt(socket.SO_LINGER, struct.pack("ii", 1, 0))
+        self.transport.abort()
+
+    def _sockopt(self, option: int, value: int | bytes) -> None:
         sock = self.transport.get_extra_info("socket")
         if sock is not None:
-            # Linger 0: close() discards the unsent buffer and sends RST instead of a FIN
-            # that would wait behind it.
             with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-        self.transport.abort()
+                sock.setsockopt(socket.SOL_SOCKET, option, value)
 
 
 def protocol_class(send_buffer_bytes: int | None) -> type[CuttingWebSocketProtocol]:

@@ -133,16 +133,20 @@ class RawWebSocket:
     async def connect(cls, server: ServerProcess, path: str = "/api/v1/ws/telemetry"
                       ) -> RawWebSocket:
         reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
-        key = base64.b64encode(os.urandom(16)).decode()
-        auth = server.ws_headers["Authorization"]
-        writer.write((f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
-                      "Upgrade: websocket\r\nConnection: Upgrade\r\n"
-                      f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
-                      f"Authorization: {auth}\r\n\r\n").encode())
+        writer.write(cls.upgrade_request(server, path))
         await writer.drain()
         head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 10)
         assert head.startswith(b"HTTP/1.1 101"), head
         return cls(reader, writer)
+
+    @staticmethod
+    def upgrade_request(server: ServerProcess, path: str = "/api/v1/ws/telemetry") -> bytes:
+        """The HTTP request that opens an authenticated WebSocket on ``path``."""
+        key = base64.b64encode(os.urandom(16)).decode()
+        return (f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
+                "Upgrade: websocket\r\nConnection: Upgrade\r\n"
+                f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                f"Authorization: {server.ws_headers['Authorization']}\r\n\r\n").encode()
 
     @staticmethod
     def frame(opcode: int, payload: bytes, *, fin: bool = True, mask: bool = True,
@@ -338,7 +342,6 @@ def test_many_connect_disconnect_cycles_leak_no_connection(
     assert _open_sockets(server.proc.pid) <= sockets_before + 2
 
 
-
 def _stalled_client(server: ServerProcess) -> socket.socket:
     """A telemetry client on a 4 KiB receive buffer that, after the handshake, reads nothing:
     a stalled link, or a client too slow to ever reach the server's ping."""
@@ -346,11 +349,7 @@ def _stalled_client(server: ServerProcess) -> socket.socket:
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     s.settimeout(10)
     s.connect(("127.0.0.1", server.port))
-    key = base64.b64encode(os.urandom(16)).decode()
-    s.sendall((f"GET /api/v1/ws/telemetry HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
-               "Upgrade: websocket\r\nConnection: Upgrade\r\n"
-               f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
-               f"Authorization: {server.ws_headers['Authorization']}\r\n\r\n").encode())
+    s.sendall(RawWebSocket.upgrade_request(server))
     head = b""
     while b"\r\n\r\n" not in head:
         head += s.recv(1)
